@@ -1,0 +1,1 @@
+"""Serial gripper tests: protocols, the owner-thread link and both backends against emulators."""
