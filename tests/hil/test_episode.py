@@ -1,0 +1,49 @@
+"""Hardware-in-the-loop: full episodes of the service against the simulated HAL."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.hil.harness import make_config, run
+from vista_rt.safety.watchdog import Level
+
+pytestmark = [pytest.mark.hil, pytest.mark.slow]
+
+
+def test_lockstep_grasp_episode_succeeds_and_is_recorded(tmp_path: Path) -> None:
+    r = run(make_config(tmp_path))
+    res = r.result
+    assert res.success, res.reason
+    assert res.level == Level.OK
+    assert res.metrics["lift_m"] > 0.04
+    assert res.late_actions == 0
+    # the recording holds the whole episode: state, perception, actions, both cameras
+    assert r.recording is not None
+    ep = r.recording.episode(0)
+    arm = ep.stream("arm")
+    assert len(arm) >= res.ticks - 1
+    assert arm.t[-1] == pytest.approx(res.sim_time_s, abs=0.1)
+    per = ep.stream("perception")
+    c = per["c_t"]
+    assert c.max() > 0.5 and c[:5].max() < 0.1  # contact appears only once the fingers close
+    assert ep.stream("camera/wrist")["color"].shape[1:] == (240, 424, 3)
+    assert ep.result is not None and ep.result["success"] is True
+    # lockstep runs are deterministic: the same seed gives the same trajectory
+    r2 = run(make_config(tmp_path / "again"))
+    arm2 = r2.recording.episode(0).stream("arm") if r2.recording else None
+    assert arm2 is not None
+    n = min(len(arm), len(arm2))
+    assert np.allclose(arm["tcp_pose"][:n], arm2["tcp_pose"][:n])
+
+
+def test_realtime_mode_runs_the_same_code(tmp_path: Path) -> None:
+    cfg = make_config(tmp_path, runtime__time_mode="realtime", task__time_limit_s=2.0)
+    r = run(cfg)
+    res = r.result
+    # two seconds of wall time: the controller is still approaching; nothing tripped
+    assert res.level <= Level.HOLD, res.events
+    assert 1.8 <= res.sim_time_s <= 2.6
+    assert res.ticks >= 30

@@ -1,0 +1,270 @@
+"""``vista-rt run``: build the HAL from config, run episodes, print results and latencies."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from typing import Any, Protocol, cast
+
+import structlog
+
+from hw.errors import HalConfigError, HalError
+from hw.interfaces import Hal
+from hw.registry import BuildContext, build_hal
+from hw.types import EdgeGroundTruth
+from vista_rt.config import Config
+from vista_rt.perception.base import Perception
+from vista_rt.perception.oracle import OraclePerception
+from vista_rt.policy.base import Policy
+from vista_rt.policy.scripted import scripted_grasp_for
+from vista_rt.runtime.clock import Clock, LockstepClock, RealClock
+from vista_rt.runtime.service import Episode, EpisodeResult, EpisodeSink, Evaluator
+from vista_rt.runtime.stats import StageTable
+from vista_rt.safety.guard import SafetyGuard
+from vista_rt.safety.watchdog import Level, Watchdog
+from vista_rt.tasks.base import Task, get_task
+
+log = structlog.get_logger(__name__)
+
+EXIT_OK = 0
+EXIT_TASK_FAILED = 1
+EXIT_USAGE = 2
+EXIT_HAL = 3
+EXIT_SAFETY = 4
+
+
+class SimWorldLike(Protocol):
+    """What the service uses of :class:`hw.sim.world.SimWorld` (kept structural: app does not
+    import the simulator, so a hardware-only install never loads MuJoCo)."""
+
+    def edge_ground_truth(self) -> EdgeGroundTruth: ...
+
+    def tcp_to_fingertip(self) -> float: ...
+
+    def step_until(self, t: float) -> None: ...
+
+    def start(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+    def close(self) -> None: ...
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+
+def sim_world(hal: Hal) -> SimWorldLike | None:
+    world = hal.extras.get("sim_world")
+    return cast(SimWorldLike, world) if world is not None else None
+
+
+class SetupError(ValueError):
+    """A configuration that validates but cannot be run (e.g. oracle perception on hardware)."""
+
+
+@dataclass
+class RunSummary:
+    results: list[EpisodeResult] = field(default_factory=list)
+    stats: StageTable = field(default_factory=StageTable)
+    wall_s: float = 0.0
+    recording: str | None = None
+
+    @property
+    def exit_code(self) -> int:
+        if any(r.level >= Level.STOP for r in self.results):
+            return EXIT_SAFETY
+        if not self.results or not all(r.success for r in self.results):
+            return EXIT_TASK_FAILED
+        return EXIT_OK
+
+
+def make_clock(cfg: Config) -> Clock:
+    return LockstepClock() if cfg.runtime.time_mode == "lockstep" else RealClock()
+
+
+def make_perception(cfg: Config, hal: Hal) -> Perception:
+    mode = cfg.perception.mode
+    world = sim_world(hal)
+    if mode == "vision":
+        raise SetupError("perception.mode 'vision' needs the vision perception engine, which this build does not have")
+    if world is None:
+        raise SetupError(
+            "perception on real hardware needs the vision engine (perception.mode 'vision'), not in this build; "
+            "'oracle' reads simulator ground truth and is refused on real devices"
+        )
+    if mode == "auto":
+        log.warning("perception.auto_oracle", reason="vision engine not in this build; using the sim oracle")
+    return OraclePerception(world, cfg.perception.n_points, cfg.perception.energy)
+
+
+def make_policy(cfg: Config, hal: Hal, task: Task) -> Policy:
+    """``policy.name``: ``expert`` (the task's scripted expert) or a registered policy name."""
+    name = cfg.policy.name
+    if name == "expert":
+        return task.expert(cfg, hal)
+    if name == "scripted-grasp":
+        return scripted_grasp_for(cfg, hal)
+    raise SetupError(f"policy {name!r} is not available; this build has: expert, scripted-grasp")
+
+
+@contextlib.asynccontextmanager
+async def open_hal(cfg: Config, clock: Clock, task: Task | None = None) -> AsyncIterator[Hal]:
+    """Build and open every device; close them all on exit, whatever happened."""
+    ctx = BuildContext(config=cfg.hal, clock=clock, lockstep=cfg.runtime.time_mode == "lockstep", seed=cfg.seed)
+    if task is not None and cfg.hal.is_sim:
+        ctx.shared["sim_elements"] = task.scene_elements(cfg)
+    hal = build_hal(ctx)
+    world = sim_world(hal)
+    async with contextlib.AsyncExitStack() as stack:
+        for dev in hal.devices():
+            await stack.enter_async_context(dev)
+        if world is not None:
+            if isinstance(clock, LockstepClock):
+                clock.bind(world.step_until)
+            else:
+                world.start()
+                stack.callback(world.stop)
+            stack.callback(world.close)
+        yield hal
+
+
+class _NullSink:
+    def append(self, stream: str, t: float, **fields: Any) -> None:
+        return None
+
+
+async def run_episodes(cfg: Config, *, on_result: Any = None) -> RunSummary:
+    clock = make_clock(cfg)
+    summary = RunSummary()
+    wall0 = time.perf_counter()
+    recorder = None
+    if cfg.recorder.enabled:
+        from vista_rt.recorder import Recorder
+
+        recorder = Recorder.for_run(cfg)
+        summary.recording = str(recorder.path)
+    task = get_task(cfg.task.name)
+    try:
+        async with open_hal(cfg, clock, task) as hal:
+            world = sim_world(hal)
+            perception = make_perception(cfg, hal)
+            policy = make_policy(cfg, hal, task)
+            g = hal.gripper
+            guard = SafetyGuard(cfg.safety, hal.arm.limits, g.width_range, g.max_speed, g.max_force)
+            current: dict[str, Episode] = {}
+
+            async def stopper(level: Level, reason: str) -> None:
+                with contextlib.suppress(HalError, TimeoutError):
+                    async with asyncio.timeout(cfg.runtime.watchdog.device_timeout_s):
+                        await hal.arm.stop()
+
+            def on_event(ev: Any) -> None:
+                ep = current.get("ep")
+                if ep is not None:
+                    ep.on_safety_event(ev)
+
+            watchdog = Watchdog(cfg.runtime, guard, clock, stopper, on_event)
+            for dev in hal.devices():
+                watchdog.watch_device(dev.name, dev.kind)
+                dev.subscribe_faults(watchdog.on_device_fault)
+            await hal.arm.set_watchdog(cfg.runtime.watchdog.arm_watchdog_hz)
+            for i in range(cfg.episodes):
+                seed = cfg.seed + i
+                if world is not None:
+                    if i > 0 or watchdog.level != Level.OK:
+                        # A new simulated episode is a new world: the simulated operator clears latches.
+                        await watchdog.wait_stopped()
+                        await hal.arm.clear_protective_stop()
+                        if not watchdog.clear("sim-episode-reset"):
+                            raise SetupError("could not clear the previous episode's safety latch")
+                    world.reset(seed)
+                elif watchdog.level >= Level.STOP:
+                    log.error("run.latched", reason="a stop is latched; an operator must clear it before more episodes")
+                    break
+                evaluator: Evaluator | None = task.evaluator(cfg, world) if world is not None else None
+                sink: EpisodeSink = recorder.start_episode(i, {"seed": seed}) if recorder is not None else _NullSink()
+                ep = Episode(
+                    cfg,
+                    hal,
+                    clock,
+                    policy,
+                    perception,
+                    guard,
+                    watchdog,
+                    summary.stats,
+                    evaluator=evaluator,
+                    sink=sink,
+                    index=i,
+                    seed=seed,
+                )
+                current["ep"] = ep
+                result = await ep.run()
+                if recorder is not None:
+                    recorder.end_episode(i, _result_dict(result))
+                summary.results.append(result)
+                if on_result is not None:
+                    on_result(result)
+    finally:
+        if recorder is not None:
+            recorder.close()
+        summary.wall_s = time.perf_counter() - wall0
+    return summary
+
+
+def _result_dict(r: EpisodeResult) -> dict[str, Any]:
+    return {
+        "index": r.index,
+        "seed": r.seed,
+        "success": r.success,
+        "reason": r.reason,
+        "sim_time_s": r.sim_time_s,
+        "wall_time_s": r.wall_time_s,
+        "level": r.level.name,
+        "metrics": r.metrics,
+        "events": [
+            {
+                "t_detect": e.t_detect,
+                "t_action": e.t_action,
+                "level": e.level.name,
+                "source": e.source,
+                "reason": e.reason,
+            }
+            for e in r.events
+        ],
+    }
+
+
+def format_result(r: EpisodeResult) -> str:
+    status = "SUCCESS" if r.success else "FAILED "
+    speed = r.sim_time_s / r.wall_time_s if r.wall_time_s > 0 else float("nan")
+    return (
+        f"episode {r.index:3d}  seed {r.seed:4d}  {status}  {r.reason}  "
+        f"[{r.sim_time_s:5.2f} s sim, {r.wall_time_s:5.2f} s wall, {speed:4.1f}x real time, safety {r.level.name}]"
+    )
+
+
+def run(cfg: Config, console: Any) -> int:
+    """Entry point of ``vista-rt run``; returns the process exit code."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        summary = asyncio.run(run_episodes(cfg, on_result=lambda r: console.line(format_result(r))))
+    except SetupError as exc:
+        console.error(str(exc))
+        return EXIT_USAGE
+    except HalConfigError as exc:
+        console.error(str(exc))
+        return EXIT_USAGE
+    except HalError as exc:
+        console.error(f"hardware: {exc}")
+        return EXIT_HAL
+    ok = sum(r.success for r in summary.results)
+    console.line(f"{ok}/{len(summary.results)} episodes succeeded in {summary.wall_s:.1f} s wall time")
+    if summary.recording:
+        console.line(f"recording: {summary.recording}")
+    console.line("latency (ms):")
+    console.line(summary.stats.format_table())
+    summary.stats.log(log)
+    return summary.exit_code

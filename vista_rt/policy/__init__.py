@@ -1,0 +1,1 @@
+"""Policies: the slot ``predict(observation window) -> timestamped action chunk``."""

@@ -1,0 +1,690 @@
+"""One episode of the control service: the periodic tasks, wired through ring buffers.
+
+Tasks and their phase inside each tick (period ``1 / runtime.rate_hz``)::
+
+    offset 0                   state (arm + gripper)  -> rings.arm, rings.gripper
+    offset 0                   camera/<role> (each)    -> rings.cameras[role]
+    phases.perception          perception              -> rings.perception   (VDF, E, c_t)
+    phases.policy              watchdog                   (staleness, escalation, robot kick)
+    phases.policy              policy                  -> current action chunk
+    phases.command             command                 -> safety guard -> arm / gripper
+    0.95 period                recorder                <- every ring (new entries only)
+
+Every task is a :class:`~vista_rt.runtime.scheduler.PeriodicTask` on the injected clock, so
+the same code runs in real time and in lockstep with the simulator. Device calls are bounded
+by ``runtime.watchdog.device_timeout_s``; a device that hangs turns into a timeout reported to
+the watchdog, which trips the guard and stops the arm in the same call.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+import zlib
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
+import structlog
+
+from hw.errors import HalConnectionError, HalError, HalTimeoutError, NotApprovedError, ProtectiveStopError
+from hw.interfaces import Camera, Hal
+from hw.types import ArmState, DeviceFault, GripperState, RGBDFrame, RobotMode, SafetyMode, Waypoint
+from vista_rt.config import Config
+from vista_rt.perception.base import Perception, PerceptionOutput, TrackerStatus
+from vista_rt.policy.base import ActionChunk, CameraView, Observation, Policy
+from vista_rt.runtime.clock import Clock
+from vista_rt.runtime.rings import Rings
+from vista_rt.runtime.scheduler import PeriodicTask
+from vista_rt.runtime.stats import StageTable
+from vista_rt.safety.guard import SafetyGuard
+from vista_rt.safety.watchdog import Level, SafetyEvent, Watchdog
+
+log = structlog.get_logger(__name__)
+
+T = TypeVar("T")
+
+GRIPPER_DEADBAND = 1e-4  # m: smaller increments send no command (the device keeps its goal)
+_STATUS_CODE = {s: i for i, s in enumerate(TrackerStatus)}
+
+
+class EpisodeSink(Protocol):
+    """Where an episode's records go (the zarr recorder's episode writer)."""
+
+    def append(self, stream: str, t: float, **fields: Any) -> None: ...
+
+
+class Evaluator(Protocol):
+    """Task-specific success detection, fed from the world's ground truth (sim) or operator."""
+
+    def start(self) -> None: ...
+
+    def tick(self, now: float) -> None: ...
+
+    def finish(self, chunk_done: bool, reason: str) -> EpisodeOutcome: ...
+
+
+@dataclass(slots=True)
+class EpisodeOutcome:
+    success: bool
+    reason: str
+    metrics: dict[str, float] = field(default_factory=dict)
+    info: dict[str, str] = field(default_factory=dict)  # e.g. {"variant": "cylinder-4cm"}
+
+
+@dataclass(slots=True)
+class EpisodeResult:
+    index: int
+    seed: int
+    success: bool
+    reason: str
+    sim_time_s: float
+    wall_time_s: float
+    level: Level
+    events: list[SafetyEvent]
+    metrics: dict[str, float]
+    ticks: int
+    late_actions: int
+    info: dict[str, str] = field(default_factory=dict)
+
+
+def frame_digest(frame: RGBDFrame) -> int:
+    """Cheap content hash of a strided subsample: equal digests on consecutive frames with new
+    timestamps mean a frozen stream."""
+    sub = frame.color[::16, ::16]
+    return zlib.crc32(np.ascontiguousarray(sub).tobytes()) ^ zlib.crc32(
+        np.ascontiguousarray(frame.depth[::16, ::16]).tobytes()
+    )
+
+
+class Episode:
+    """Runs one episode against an open HAL."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        hal: Hal,
+        clock: Clock,
+        policy: Policy,
+        perception: Perception,
+        guard: SafetyGuard,
+        watchdog: Watchdog,
+        stats: StageTable,
+        evaluator: Evaluator | None = None,
+        sink: EpisodeSink | None = None,
+        index: int = 0,
+        seed: int = 0,
+    ) -> None:
+        self.cfg = cfg
+        self.hal = hal
+        self.clock = clock
+        self.policy = policy
+        self.perception = perception
+        self.guard = guard
+        self.watchdog = watchdog
+        self.stats = stats
+        self.evaluator = evaluator
+        self.sink = sink
+        self.index = index
+        self.seed = seed
+        self.period = cfg.runtime.period
+        self.device_timeout = cfg.runtime.watchdog.device_timeout_s
+        self.rings = Rings.create(hal.cameras, cfg.perception.n_points, cfg.runtime.ring_capacity)
+        self.chunk: ActionChunk | None = None
+        self.chunk_capture_t = float("nan")
+        self._last_gripper_action_t = -np.inf
+        self._last_safe_pose: np.ndarray | None = None
+        self._done = asyncio.Event()
+        self._end_reason = ""
+        self._chunk_done = False
+        self._recorded: dict[str, int] = {}
+        self._image_counter: dict[str, int] = {}
+        self.late_actions = 0
+        self._tasks: list[PeriodicTask] = []
+        self._t_start = 0.0
+        self._trip_t: float | None = None
+        self.overruns: dict[str, int] = {}
+        self._tracker_status: TrackerStatus | None = None
+        mode = cfg.runtime.watchdog.enforce_budgets
+        self.enforce_budgets = mode == "always" or (mode == "realtime" and not clock.lockstep)
+
+    # ------------------------------------------------------------------ device calls
+    async def _call(self, source: str, coro: Awaitable[T]) -> T | None:
+        """Await a device call with the device timeout; report failures to the watchdog."""
+        try:
+            async with asyncio.timeout(self.device_timeout):
+                return await coro
+        except TimeoutError:
+            self._report(source, "timeout", f"call did not return within {self.device_timeout:.3f} s")
+        except HalTimeoutError as exc:
+            self._report(source, "timeout", str(exc))
+        except ProtectiveStopError as exc:
+            self.watchdog.report_fault(source, "protective_stop", str(exc), Level.PROTECTIVE_STOP)
+        except HalConnectionError as exc:
+            lvl = Level.PROTECTIVE_STOP if source == "arm" else Level.STOP
+            self.watchdog.report_fault(source, "disconnected", str(exc), lvl)
+        except NotApprovedError as exc:
+            self.watchdog.report_fault(source, "not_approved", str(exc), Level.STOP)
+        except HalError as exc:
+            self.watchdog.report_fault(source, "device_error", str(exc), Level.STOP)
+        return None
+
+    def _heartbeat(self, stage: str, duration: float) -> None:
+        """Budget check of one stage run; counted always, escalated per ``enforce_budgets``."""
+        budget = getattr(self.cfg.runtime.budgets, stage)
+        if duration > budget:
+            self.overruns[stage] = self.overruns.get(stage, 0) + 1
+        if self.enforce_budgets:
+            self.watchdog.heartbeat(stage, duration)
+
+    def _report(self, source: str, kind: str, detail: str) -> None:
+        self.watchdog.report_fault(source, kind, detail, Level.STOP)
+
+    # ------------------------------------------------------------------ tasks
+    async def _state_tick(self, tick: int) -> None:
+        t0 = time.perf_counter()
+        arm, grip = await asyncio.gather(
+            self._call("arm", self.hal.arm.read_state()), self._call("gripper", self.hal.gripper.read_state())
+        )
+        if arm is not None:
+            self._write_arm(arm)
+        if grip is not None:
+            self._write_gripper(grip)
+        self.stats.stage("state").add(time.perf_counter() - t0)
+
+    def _write_arm(self, s: ArmState) -> None:
+        self.rings.arm.write(
+            s.t_host,
+            tcp_pose=s.tcp_pose,
+            joints=s.joints,
+            tcp_speed=s.tcp_speed,
+            tcp_force=s.tcp_force,
+            t_controller=s.t_controller,
+            safety_mode=int(s.safety_mode),
+            program_running=s.program_running,
+            connected=s.connected,
+        )
+        if s.connected:
+            # age on the runtime clock; a controller timestamp that stops advancing is a frozen stream
+            self.watchdog.input_seen("arm_state", s.t_host, hash(s.t_controller))
+        if s.safety_mode == SafetyMode.PROTECTIVE_STOP:
+            self.watchdog.report_fault("arm", "protective_stop", "arm reports a protective stop", Level.PROTECTIVE_STOP)
+        elif not s.safety_mode.allows_motion:
+            self.watchdog.report_fault(
+                "arm", "safety_mode", f"arm safety mode {s.safety_mode.name}", Level.PROTECTIVE_STOP
+            )
+        elif not s.program_running:
+            self.watchdog.report_fault("arm", "program_stopped", "arm control script not running", Level.STOP)
+
+    def _write_gripper(self, s: GripperState) -> None:
+        self.rings.gripper.write(
+            s.t_host, width=s.width, speed=s.speed, force=s.force, moving=s.moving, fault=int(s.fault)
+        )
+        self.watchdog.input_seen("gripper_state", s.t_host)
+        if s.fault != 0:
+            self.watchdog.report_fault(
+                "gripper", "fault", f"gripper fault {s.fault.name}: {s.fault_detail}", Level.STOP
+            )
+
+    def _camera_tick_fn(self, role: str, cam: Camera) -> Callable[[int], Awaitable[None]]:
+        ring = self.rings.cameras[role]
+
+        async def tick(_: int) -> None:
+            t0 = time.perf_counter()
+            frame = await self._read_frame(role, cam)
+            if frame is None:
+                return
+            ring.write(frame.t_host, color=frame.color, depth=frame.depth, seq=frame.seq, t_device=frame.t_device)
+            digest = frame_digest(frame)
+            self.watchdog.input_seen(f"camera.{role}", frame.t_host, digest)
+            self.stats.stage(f"camera.{role}").add(time.perf_counter() - t0)
+            capture = max(0.0, self.clock.now() - frame.t_host)
+            self.stats.stage("capture").add(capture)
+            self._heartbeat("camera", capture)
+
+        return tick
+
+    async def _read_frame(self, role: str, cam: Camera) -> RGBDFrame | None:
+        try:
+            async with asyncio.timeout(self.device_timeout + self.period):
+                return await cam.read(
+                    timeout=self.period if getattr(self.clock, "lockstep", False) else self.period * 2
+                )
+        except (TimeoutError, HalTimeoutError):
+            # No new frame: the watchdog judges the stream by the age of the last frame.
+            return None
+        except HalError as exc:
+            self.watchdog.report_fault(f"camera.{role}", "device_error", str(exc), Level.STOP)
+            return None
+
+    async def _perception_tick(self, _: int) -> None:
+        t0 = time.perf_counter()
+        grip_e = self.rings.gripper.latest()
+        if grip_e is None:
+            return
+        grip = GripperState(
+            t_host=grip_e.t,
+            t_device=grip_e.t,
+            width=float(grip_e["width"]),
+            speed=float(grip_e["speed"]),
+            force=float(grip_e["force"]),
+            moving=bool(grip_e["moving"]),
+        )
+        frame: RGBDFrame | None = None
+        wrist = self.rings.cameras.get("wrist")
+        if wrist is not None and self.perception.name != "oracle":
+            e = wrist.latest()
+            if e is not None:
+                frame = RGBDFrame(
+                    seq=int(e["seq"]),
+                    t_host=e.t,
+                    t_device=float(e["t_device"]),
+                    color=e["color"],
+                    depth=e["depth"],
+                    serial=self.hal.cameras["wrist"].serial,
+                )
+        now = self.clock.now()
+        out = self.perception.process(frame, grip, now)
+        self._write_perception(out)
+        dur = time.perf_counter() - t0
+        self.stats.stage("perception").add(dur)
+        self._heartbeat("perception", dur)
+
+    def _write_perception(self, out: PerceptionOutput) -> None:
+        self.rings.perception.write(
+            out.t_capture,
+            vdf=out.vdf,
+            energy=out.energy,
+            c_raw=out.c_raw,
+            c_t=out.c_t,
+            status=_STATUS_CODE[out.status],
+            valid=out.valid,
+            frame_t=out.t_capture,
+        )
+        if out.valid:
+            self.watchdog.input_seen("perception", out.t_capture)
+        if out.status != self._tracker_status:
+            # DEGRADED/LOST already gate the deformation features to the neutral embedding;
+            # the watchdog records the transition. A tracker that stays invalid goes stale.
+            if self._tracker_status is not None:
+                self.watchdog.notice("perception", f"tracker {self._tracker_status.value} -> {out.status.value}")
+            self._tracker_status = out.status
+
+    def observation(self) -> Observation | None:
+        n = self.cfg.policy.n_obs_steps
+        arm_b = self.rings.arm.last(n)
+        grip_b = self.rings.gripper.last(n)
+        per_b = self.rings.perception.last(self.cfg.perception.horizon)
+        if len(arm_b) == 0 or len(grip_b) == 0 or len(per_b) == 0:
+            return None
+        arm = [
+            ArmState(
+                t_controller=float(arm_b["t_controller"][i]),
+                t_host=float(arm_b.t[i]),
+                tcp_pose=arm_b["tcp_pose"][i],
+                joints=arm_b["joints"][i],
+                tcp_speed=arm_b["tcp_speed"][i],
+                tcp_force=arm_b["tcp_force"][i],
+                safety_mode=SafetyMode(int(arm_b["safety_mode"][i])),
+                robot_mode=RobotMode.RUNNING,
+                program_running=bool(arm_b["program_running"][i]),
+                connected=bool(arm_b["connected"][i]),
+            )
+            for i in range(len(arm_b))
+        ]
+        grip = [
+            GripperState(
+                t_host=float(grip_b.t[i]),
+                t_device=float(grip_b.t[i]),
+                width=float(grip_b["width"][i]),
+                speed=float(grip_b["speed"][i]),
+                force=float(grip_b["force"][i]),
+                moving=bool(grip_b["moving"][i]),
+            )
+            for i in range(len(grip_b))
+        ]
+        statuses = list(TrackerStatus)
+        per = [
+            PerceptionOutput(
+                t_capture=float(per_b.t[i]),
+                seq=int(per_b.seq[i]),
+                vdf=per_b["vdf"][i],
+                energy=float(per_b["energy"][i]),
+                c_raw=float(per_b["c_raw"][i]),
+                c_t=float(per_b["c_t"][i]),
+                status=statuses[int(per_b["status"][i])],
+                valid=bool(per_b["valid"][i]),
+            )
+            for i in range(len(per_b))
+        ]
+        horizon = self.cfg.perception.horizon
+        vdf = per_b["vdf"]
+        c = per_b["c_t"]
+        if vdf.shape[0] < horizon:  # pad at the start by repeating the oldest frame
+            pad = horizon - vdf.shape[0]
+            vdf = np.concatenate([np.repeat(vdf[:1], pad, axis=0), vdf])
+            c = np.concatenate([np.repeat(c[:1], pad), c])
+        views: dict[str, CameraView] = {}
+        for role, ring in self.rings.cameras.items():
+            e = ring.latest()
+            if e is None:
+                continue
+            cam = self.hal.cameras[role]
+            frame = RGBDFrame(
+                seq=int(e["seq"]),
+                t_host=e.t,
+                t_device=float(e["t_device"]),
+                color=e["color"],
+                depth=e["depth"],
+                serial=cam.serial,
+            )
+            views[role] = CameraView(
+                frame=frame, K=cam.intrinsics.matrix(), T_parent_cam=cam.extrinsics.matrix, parent=cam.extrinsics.parent
+            )
+        return Observation(
+            t=self.clock.now(), arm=arm, gripper=grip, perception=per, vdf_window=vdf, c_window=c, cameras=views
+        )
+
+    async def _policy_tick(self, _: int) -> None:
+        if self.watchdog.level >= Level.STOP:
+            return
+        obs = self.observation()
+        if obs is None:
+            return
+        capture_t = max((v.frame.t_host for v in obs.cameras.values()), default=obs.perception[-1].t_capture)
+        t0 = time.perf_counter()
+        try:
+            if self.policy.inline:
+                chunk = self.policy.predict(obs)
+            else:
+                chunk = await asyncio.to_thread(self.policy.predict, obs)
+        except (ValueError, FloatingPointError) as exc:
+            self.watchdog.report_reject("policy", f"policy failed: {exc}")
+            return
+        dur = time.perf_counter() - t0
+        self.stats.stage("policy").add(dur)
+        self._heartbeat("policy", dur)
+        self.chunk = chunk
+        self.chunk_capture_t = capture_t
+        if chunk.done and not self._done.is_set():
+            self._chunk_done = True
+            self._finish(f"policy finished ({chunk.label})")
+
+    async def _command_tick(self, _: int) -> None:
+        level = self.watchdog.level
+        if level >= Level.STOP:
+            return
+        t0 = time.perf_counter()
+        now = self.clock.now()
+        arm_e = self.rings.arm.latest()
+        grip_e = self.rings.gripper.latest()
+        chunk = self.chunk
+        if arm_e is None or grip_e is None or chunk is None:
+            return
+        arm = self._arm_from_entry(arm_e)
+        sent_arm = sent_grip = False
+        target_pose = np.full(6, np.nan)
+        g_target = float("nan")
+        delta = 0.0
+        # In a hold the last safe target is repeated. A hold caused only by rejected policy
+        # commands keeps checking the policy's output: a good command releases the hold, more
+        # bad ones escalate to a stop.
+        policy_hold = level == Level.HOLD and all(k == "reject:policy" for k in self.watchdog.hold_keys)
+        use_policy = level == Level.OK or policy_hold
+        hold = self._hold_waypoints(now)
+        if use_policy:
+            times = chunk.times()
+            keep = times > now
+            self.late_actions += int(np.sum(times <= now - self.period / 2))
+            waypoints = tuple(
+                Waypoint(t=float(t), pose=p) for t, p in zip(times[keep], chunk.arm_poses[keep], strict=True)
+            )
+        else:
+            waypoints = hold
+        approved = None
+        if waypoints:
+            verdict = self.guard.approve_arm(waypoints, arm, now)
+            if verdict.approved is not None:
+                approved = verdict.approved
+                if use_policy:
+                    self.watchdog.report_accept("policy")
+            else:
+                self.watchdog.report_reject("policy" if use_policy else "hold", verdict.reject or "rejected")
+                if use_policy and hold and self.watchdog.level == Level.HOLD:
+                    approved = self.guard.approve_arm(hold, arm, now).approved
+        if approved is not None:
+            await self._call("arm", self.hal.arm.servo(approved))
+            first = approved.command.waypoints[0].pose
+            target_pose = np.asarray(first)
+            self._last_safe_pose = np.asarray(first).copy()
+            sent_arm = True
+            level = self.watchdog.level
+        if level == Level.OK:
+            idx = chunk.index_at(now)
+            if idx is not None:
+                t_act = float(chunk.times()[idx])
+                if t_act > self._last_gripper_action_t:
+                    self._last_gripper_action_t = t_act
+                    delta = float(chunk.gripper_deltas[idx])
+                    if abs(delta) >= GRIPPER_DEADBAND:
+                        grip = self._gripper_from_entry(grip_e)
+                        per = self.rings.perception.latest()
+                        energy = float(per["energy"]) if per is not None else 0.0
+                        gv = self.guard.approve_gripper(
+                            grip.width + delta, grip, energy, speed=chunk.gripper_speed, force=chunk.gripper_force
+                        )
+                        if gv.approved is None:
+                            self.watchdog.report_reject("policy", gv.reject or "rejected")
+                        else:
+                            await self._call("gripper", self.hal.gripper.move(gv.approved))
+                            g_target = gv.approved.command.width
+                            sent_grip = True
+        self.rings.action.write(
+            now,
+            tcp_target=target_pose,
+            gripper_delta=delta,
+            gripper_target=g_target,
+            sent_arm=sent_arm,
+            sent_gripper=sent_grip,
+            level=int(level),
+            obs_t=now,
+            capture_t=self.chunk_capture_t,
+        )
+        dur = time.perf_counter() - t0
+        self.stats.stage("command").add(dur)
+        if sent_arm and np.isfinite(self.chunk_capture_t):
+            self.stats.stage("capture_to_command").add(max(0.0, self.clock.now() - self.chunk_capture_t))
+        self._heartbeat("command", dur)
+
+    def _hold_waypoints(self, now: float) -> tuple[Waypoint, ...]:
+        if self._last_safe_pose is None:
+            return ()
+        return (Waypoint(t=now + self.period, pose=self._last_safe_pose),)
+
+    def _arm_from_entry(self, e: Any) -> ArmState:
+        return ArmState(
+            t_controller=float(e["t_controller"]),
+            t_host=e.t,
+            tcp_pose=e["tcp_pose"],
+            joints=e["joints"],
+            tcp_speed=e["tcp_speed"],
+            tcp_force=e["tcp_force"],
+            safety_mode=SafetyMode(int(e["safety_mode"])),
+            robot_mode=RobotMode.RUNNING,
+            program_running=bool(e["program_running"]),
+            connected=bool(e["connected"]),
+        )
+
+    @staticmethod
+    def _gripper_from_entry(e: Any) -> GripperState:
+        return GripperState(
+            t_host=e.t,
+            t_device=e.t,
+            width=float(e["width"]),
+            speed=float(e["speed"]),
+            force=float(e["force"]),
+            moving=bool(e["moving"]),
+        )
+
+    async def _watchdog_tick(self, _: int) -> None:
+        await self.watchdog.tick()
+        if self.evaluator is not None:
+            self.evaluator.tick(self.clock.now())
+        if self.watchdog.level < Level.STOP:
+            # The robot-side watchdog: if this loop stalls or dies, the controller stops the arm.
+            await self._call("arm", self.hal.arm.kick_watchdog())
+        now = self.clock.now()
+        if self.watchdog.level >= Level.STOP:
+            if self._trip_t is None:
+                self._trip_t = now
+            if now - self._trip_t >= 0.5:
+                ev = self.watchdog.last_event
+                self._finish(f"safety {self.watchdog.level.name}: {ev.reason if ev else ''}")
+        if now - self._t_start >= self.cfg.task.time_limit_s:
+            self._finish(f"time limit {self.cfg.task.time_limit_s:.1f} s reached")
+
+    def _recorder_tick(self, _: int) -> None:
+        sink = self.sink
+        if sink is None:
+            return
+        for name, ring in self.rings.all().items():
+            last = self._recorded.get(name, -1)
+            for seq in range(max(last + 1, ring.count - ring.capacity), ring.count):
+                e = ring.get(seq)
+                if e is None:
+                    continue
+                if name.startswith("camera/"):
+                    role = name.split("/", 1)[1]
+                    if role not in self.cfg.recorder.cameras:
+                        continue
+                    n = self._image_counter.get(name, 0)
+                    self._image_counter[name] = n + 1
+                    if n % self.cfg.recorder.image_every:
+                        continue
+                sink.append(name, e.t, **e.values)
+            self._recorded[name] = ring.count - 1
+
+    async def _recorder_task(self, tick: int) -> None:
+        self._recorder_tick(tick)
+
+    def on_safety_event(self, ev: SafetyEvent) -> None:
+        if self.sink is not None:
+            self.sink.append(
+                "safety",
+                ev.t_detect,
+                level=int(ev.level),
+                t_action=ev.t_action if ev.t_action is not None else float("nan"),
+                source=ev.source,
+                reason=ev.reason,
+            )
+
+    def on_device_fault(self, fault: DeviceFault) -> None:
+        self.watchdog.on_device_fault(fault)
+
+    def _finish(self, reason: str) -> None:
+        if not self._done.is_set():
+            self._end_reason = reason
+            self._done.set()
+            for t in self._tasks:
+                t.stop()
+
+    # ------------------------------------------------------------------ run
+    async def run(self) -> EpisodeResult:
+        cfg = self.cfg
+        p = self.period
+        ph = cfg.runtime.phases
+        lat = self.stats
+        self.policy.reset(self.seed)
+        self.perception.reset()
+        self._t_start = self.clock.now()
+        wall0 = time.perf_counter()
+        # inputs that never deliver must go stale, not unnoticed
+        inputs = ["arm_state", "gripper_state", "perception", *(f"camera.{r}" for r in self.hal.cameras)]
+        for name in inputs:
+            self.watchdog.expect_input(name, self._t_start)
+        if self.evaluator is not None:
+            self.evaluator.start()
+        # seed the hold target from the measured pose
+        arm0 = await self._call("arm", self.hal.arm.read_state())
+        if arm0 is not None:
+            self._last_safe_pose = np.asarray(arm0.tcp_pose).copy()
+        await self._call("arm", self.hal.arm.kick_watchdog())
+        mk = PeriodicTask
+        tasks = [
+            mk("state", p, self._state_tick, self.clock, lat.stage("lateness.state")),
+            *[
+                mk(
+                    f"camera.{role}",
+                    p,
+                    self._camera_tick_fn(role, cam),
+                    self.clock,
+                    lat.stage(f"lateness.camera.{role}"),
+                )
+                for role, cam in self.hal.cameras.items()
+            ],
+            mk(
+                "perception",
+                p,
+                self._perception_tick,
+                self.clock,
+                lat.stage("lateness.perception"),
+                phase=ph.perception,
+            ),
+            mk(
+                "watchdog",
+                p,
+                self._watchdog_tick,
+                self.clock,
+                lat.stage("lateness.watchdog"),
+                phase=ph.policy,
+            ),
+            mk("policy", p, self._policy_tick, self.clock, lat.stage("lateness.policy"), phase=ph.policy),
+            mk(
+                "command",
+                p,
+                self._command_tick,
+                self.clock,
+                lat.stage("lateness.command"),
+                phase=ph.command,
+            ),
+            mk("recorder", p, self._recorder_task, self.clock, None, phase=p * 0.95),
+        ]
+        self._tasks = tasks
+        with self.clock.hold():
+            running = [asyncio.create_task(t.run(), name=t.name) for t in tasks]
+            await asyncio.sleep(0)
+        done_wait: asyncio.Task[Any] = asyncio.create_task(self._done.wait())
+        try:
+            # the episode ends when it is done, or when a task dies (its error is raised here)
+            await asyncio.wait([done_wait, *running], return_when=asyncio.FIRST_COMPLETED)
+            for r in running:
+                if r.done() and not r.cancelled() and (err := r.exception()) is not None:
+                    raise err
+        finally:
+            # every other task is parked in sleep_until: cancelling them ends the tick cleanly
+            for r in [*running, done_wait]:
+                r.cancel()
+            await asyncio.gather(*running, done_wait, return_exceptions=True)
+        self._recorder_tick(-1)
+        outcome = (
+            self.evaluator.finish(self._chunk_done, self._end_reason)
+            if self.evaluator is not None
+            else EpisodeOutcome(success=self._chunk_done, reason=self._end_reason)
+        )
+        if self.watchdog.level >= Level.STOP and outcome.success:
+            outcome = EpisodeOutcome(False, f"safety trip: {self._end_reason}", outcome.metrics, outcome.info)
+        return EpisodeResult(
+            index=self.index,
+            seed=self.seed,
+            success=outcome.success,
+            reason=outcome.reason,
+            sim_time_s=self.clock.now() - self._t_start,
+            wall_time_s=time.perf_counter() - wall0,
+            level=self.watchdog.level,
+            events=list(self.watchdog.events),
+            metrics=outcome.metrics,
+            ticks=tasks[0].ticks,
+            late_actions=self.late_actions,
+            info=outcome.info,
+        )

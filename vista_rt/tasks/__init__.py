@@ -1,0 +1,1 @@
+"""Tasks: scenes on the simulated world, success detection and metrics."""
