@@ -175,10 +175,11 @@ async def run_episodes(cfg: Config, *, on_result: Any = None) -> RunSummary:
                 seed = cfg.seed + i
                 if world is not None:
                     if i > 0 or watchdog.level != Level.OK:
-                        # A new simulated episode is a new world: the simulated operator clears latches.
+                        # A new simulated episode is a new world: the simulated operator re-arms
+                        # the arm and clears any latched stop.
                         await watchdog.wait_stopped()
                         await hal.arm.clear_protective_stop()
-                        if not watchdog.clear("sim-episode-reset"):
+                        if (watchdog.level != Level.OK or guard.tripped) and not watchdog.clear("sim-episode-reset"):
                             raise SetupError("could not clear the previous episode's safety latch")
                     world.reset(seed)
                 elif watchdog.level >= Level.STOP:
@@ -265,6 +266,14 @@ def run(cfg: Config, console: Any) -> int:
     if summary.recording:
         console.line(f"recording: {summary.recording}")
     console.line("latency (ms):")
-    console.line(summary.stats.format_table())
+    table = summary.stats
+    if cfg.runtime.time_mode == "lockstep":
+        # virtual time does not move while a stage computes: lateness and capture age are 0 by
+        # construction, so show the stages' wall-clock durations only
+        table = StageTable(stages=tuple(n for n in table.names() if not n.startswith(("lateness.", "capture"))))
+        for n in table.names():
+            table.stage(n).add_many(summary.stats.stage(n).samples())
+        console.line("(lockstep: wall-clock stage durations; lateness is measured in --realtime runs)")
+    console.line(table.format_table())
     summary.stats.log(log)
     return summary.exit_code

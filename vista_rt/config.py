@@ -47,7 +47,7 @@ class BudgetsConfig(StrictModel):
     camera: PosFloat = 0.040  # capture latency: exposure (or render) timestamp -> frame in its ring
     perception: PosFloat = 0.015
     policy: PosFloat = 0.045
-    command: PosFloat = 0.005
+    command: PosFloat = 0.010  # guard + sending to the arm and gripper
 
 
 class PhasesConfig(StrictModel):

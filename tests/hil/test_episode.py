@@ -40,7 +40,11 @@ def test_lockstep_grasp_episode_succeeds_and_is_recorded(tmp_path: Path) -> None
 
 
 def test_realtime_mode_runs_the_same_code(tmp_path: Path) -> None:
-    cfg = make_config(tmp_path, runtime__time_mode="realtime", task__time_limit_s=2.0)
+    # budgets are enforced in real time, but whether a loaded CI machine meets them is not what
+    # this test is about (tools/bench_runtime.py measures that): count overruns, don't escalate
+    cfg = make_config(
+        tmp_path, runtime__time_mode="realtime", task__time_limit_s=2.0, runtime__watchdog__enforce_budgets="never"
+    )
     r = run(cfg)
     res = r.result
     # two seconds of wall time: the controller is still approaching; nothing tripped

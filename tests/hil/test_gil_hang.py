@@ -28,7 +28,9 @@ def test_gil_holding_hang_in_a_device_process_is_a_timeout(tmp_path: Path, monke
         return hal
 
     monkeypatch.setattr(app, "build_hal", build_with_hanging_wrist)
-    cfg = make_config(tmp_path, runtime__time_mode="realtime", task__time_limit_s=6.0)
+    cfg = make_config(
+        tmp_path, runtime__time_mode="realtime", task__time_limit_s=6.0, runtime__watchdog__enforce_budgets="never"
+    )
     r = run(cfg)
     res = r.result
     assert res.level == Level.STOP, res.events

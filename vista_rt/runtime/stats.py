@@ -65,6 +65,10 @@ class LatencyStats:
     def _window(self) -> np.ndarray[Any, np.dtype[np.float64]]:
         return self._buf[: self.count]
 
+    def add_many(self, seconds: np.ndarray[Any, np.dtype[np.float64]]) -> None:
+        for x in seconds:
+            self.add(float(x))
+
     def samples(self) -> np.ndarray[Any, np.dtype[np.float64]]:
         """A copy of the retained samples (seconds), for benchmarks and plots."""
         return self._window().copy()

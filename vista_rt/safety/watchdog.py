@@ -9,7 +9,9 @@ Levels
     Transient. The service repeats the last safe target (no new motion). It clears by itself
     as soon as every condition that raised it is fine again.
 ``STOP``
-    Latched. Servo stop of the arm, gripper stopped. Only :meth:`Watchdog.clear` releases it.
+    Latched. Servo stop of the arm; the gripper keeps its last goal (opening it would drop a
+    held object) and no further command passes the guard. Only :meth:`Watchdog.clear`
+    releases it.
 ``PROTECTIVE_STOP``
     Latched, as the UR controller's: the arm is (or must be treated as) in a protective stop;
     an operator clears it, and the service re-seeds the interpolator from the measured pose.
