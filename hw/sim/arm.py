@@ -462,7 +462,12 @@ class SimArm(Arm):
         return self._worker
 
     async def read_state(self) -> ArmState:
-        return await self._w().call(self._ctl.read_state, self.call_timeout_s, "read_state")
+        # The controller publishes its state; reading it is a copy under the world lock, as the
+        # UR3 backend reads its shared-memory ring. An injected hang goes through the worker.
+        worker = self._w()
+        if worker.stuck or self.world.faults.hang_pending(self.name):
+            return await worker.call(self._ctl.read_state, self.call_timeout_s, "read_state")
+        return self._ctl.read_state()
 
     async def servo(self, command: Approved[ServoCommand]) -> None:
         servo = require_approved(command, ServoCommand, self.name)

@@ -164,6 +164,7 @@ class SimCamera(Camera):
         self._rng = np.random.default_rng([world.seed, 7 if role == "global" else 11])
         world.add_reset_listener(self._on_reset)
         self._renderer: _FrameRenderer | None = None
+        self._rendering = False  # a lockstep frame is being rendered from the shared scene
         self._worker: DeviceWorker | None = None
         self._seq = 0
         self._dropped = 0
@@ -278,11 +279,13 @@ class SimCamera(Camera):
             raise DeviceClosedError("camera renderer is not running", device=self.name)
         return self._renderer
 
-    def _capture(self) -> RGBDFrame:
+    def _capture(self, snap: _Snapshot | None = None) -> RGBDFrame:
+        """Render a frame; ``snap`` is a scene snapshot already taken (lockstep), else take one."""
         r = self._r()
         frozen = self.world.faults.is_active("camera_freeze", self.role) and self._last_images is not None
-        with self.world.lock:
-            snap = r.snapshot()
+        if snap is None:
+            with self.world.lock:
+                snap = r.snapshot()
         if frozen and self._last_images is not None:
             color, depth = self._last_images[0].copy(), self._last_images[1].copy()
         else:
@@ -389,7 +392,22 @@ class SimCamera(Camera):
         worker = self._worker
         if worker is None:
             raise DeviceClosedError("camera is not open", device=self.name)
-        frame = await worker.call(self._capture, timeout, "read")
+        # The exposure happens now: copy the scene at this sim time on the calling thread
+        # (mjv_updateScene needs no GL context), then render on the GL thread. Virtual time
+        # may move on while the frame renders, as a real camera's readout takes time.
+        if self._rendering:
+            raise HalTimeoutError("the previous frame is still rendering", device=self.name)
+        with w.lock:
+            snap = self._r().snapshot()
+        self._rendering = True
+
+        def job() -> RGBDFrame:
+            try:
+                return self._capture(snap)
+            finally:
+                self._rendering = False
+
+        frame = await worker.call(job, timeout, "read")
         self._last_read_seq = frame.seq
         return frame
 

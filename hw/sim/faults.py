@@ -120,6 +120,10 @@ class FaultBoard:
         return any(f.kind == kind and (f.target in ("", target)) for f in self._active)
 
     # ------------------------------------------------------------------ hangs
+    def hang_pending(self, device: str) -> bool:
+        """Whether the next call to ``device`` will hang (without consuming the hang)."""
+        return device in self._pending_hangs
+
     def take_hang(self, device: str) -> bool:
         if not self._pending_hangs:
             return False
@@ -165,6 +169,7 @@ class DeviceWorker:
         self._periodic = periodic
         self._queue: queue.Queue[Any] = queue.Queue()
         self._closed = False
+        self.stuck = False  # a call is blocked in an injected hang
         self._ready: concurrent.futures.Future[None] = concurrent.futures.Future()
         self._thread = threading.Thread(target=self._run, name=f"sim-{name}", daemon=True)
         self._thread.start()
@@ -211,7 +216,9 @@ class DeviceWorker:
                     continue
                 if self._faults.take_hang(self.name):
                     log.warning("sim device call hung (injected)", device=self.name)
+                    self.stuck = True
                     self._faults.wait_released(lambda: self._closed)
+                    self.stuck = False
                     if self._closed:
                         fut.set_exception(DeviceClosedError("device closed while a call was hung", device=self.name))
                         continue

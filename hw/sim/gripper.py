@@ -7,12 +7,17 @@ the commanded (and configured maximum) force. The measured width is the inner di
 between the finger roots; the force estimate is the actuator's force, as a real gripper
 estimates it from motor current.
 
+``command_latency_s`` models the transport and firmware delay of a real gripper: a move takes
+effect that much sim time after :meth:`GripperController.move` accepted it (commands keep
+their order). ``stop`` is not delayed and drops the moves still in flight.
+
 :class:`SimGripper` is the device: calls run on its worker thread with a timeout.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Self, TypeVar
@@ -56,6 +61,8 @@ class GripperController:
         self.force = cfg.max_force
         self.fault = GripperFault.NONE
         self.fault_detail = ""
+        # moves accepted but not yet in effect: (sim time they take effect, width, speed, force)
+        self._pending: collections.deque[tuple[float, float, float, float]] = collections.deque()
 
     def reset_joints(self) -> None:
         d, w = self.world.data, self.world
@@ -64,6 +71,7 @@ class GripperController:
         d.ctrl[self.actuator] = self.cfg.width_max
 
     def reset(self) -> None:
+        self._pending.clear()
         self.target = self.setpoint = self.cfg.width_max
         self.fault = GripperFault.NONE
         self.fault_detail = ""
@@ -75,7 +83,16 @@ class GripperController:
         self.force = force
         self.world.model.actuator_forcerange[self.actuator] = (-force, force)
 
+    def _apply(self, width: float, speed: float, force: float) -> None:
+        self.speed = speed
+        self._set_force(force)
+        self.target = width
+
     def before_step(self) -> None:
+        pending = self._pending
+        while pending and pending[0][0] <= self.world.time + 1e-9:
+            _, width, speed, force = pending.popleft()
+            self._apply(width, speed, force)
         err = self.target - self.setpoint
         if err != 0.0:
             step = self.speed * self.world.timestep
@@ -113,13 +130,18 @@ class GripperController:
                 device="gripper",
             )
         width = float(np.clip(cmd.width, self.cfg.width_min, self.cfg.width_max))
+        speed = min(cmd.speed, self.cfg.max_speed)
+        force = min(cmd.force, self.cfg.max_force)
         with self.world.lock:
-            self.speed = min(cmd.speed, self.cfg.max_speed)
-            self._set_force(min(cmd.force, self.cfg.max_force))
-            self.target = width
+            latency = self.cfg.command_latency_s
+            if latency > 0:
+                self._pending.append((self.world.time + latency, width, speed, force))
+            else:
+                self._apply(width, speed, force)
 
     def stop(self) -> None:
         with self.world.lock:
+            self._pending.clear()
             width = float(np.clip(self.world.gripper_width(), self.cfg.width_min, self.cfg.width_max))
             self.target = self.setpoint = width
             self.world.data.ctrl[self.actuator] = width
@@ -195,7 +217,15 @@ class SimGripper(Gripper):
         return await worker.call(fn, self.call_timeout_s, what)
 
     async def read_state(self) -> GripperState:
-        return await self._run("read_state", self._ctl.read_state)
+        # The latest status is a copy under the world lock (the serial backends likewise return
+        # their polled status slot); faults and injected hangs take the device path.
+        faults = self.world.faults
+        worker = self._worker
+        stuck = worker is not None and worker.stuck
+        if stuck or faults.hang_pending(self.name) or faults.is_active("gripper_timeout"):
+            return await self._run("read_state", self._ctl.read_state)
+        self._check_open()
+        return self._ctl.read_state()
 
     async def move(self, command: Approved[GripperCommand]) -> None:
         cmd = require_approved(command, GripperCommand, self.name)

@@ -35,6 +35,8 @@ class Clock(Protocol):
 
     def hold(self) -> AbstractContextManager[None]: ...
 
+    def background(self, until: float) -> AbstractContextManager[None]: ...
+
 
 class RealClock:
     """``time.monotonic()``; sleeps end at the deadline (asyncio's loop clock is monotonic too)."""
@@ -57,6 +59,10 @@ class RealClock:
     def hold(self) -> Iterator[None]:
         yield
 
+    @contextmanager
+    def background(self, until: float) -> Iterator[None]:
+        yield
+
 
 class LockstepClock:
     """Virtual time advanced only when every participant waits."""
@@ -70,6 +76,9 @@ class LockstepClock:
         self._order = itertools.count()
         # (deadline, order, future, is_participant)
         self._sleepers: list[tuple[float, int, asyncio.Future[None], bool]] = []
+        # participants doing work that may overlap virtual time, each with the latest time
+        # that work may take: task -> until
+        self._background: dict[asyncio.Task[object] | None, float] = {}
 
     def now(self) -> float:
         return self._now
@@ -102,6 +111,24 @@ class LockstepClock:
         with self.participant("startup"):
             yield
 
+    @contextmanager
+    def background(self, until: float) -> Iterator[None]:
+        """Let virtual time run on, up to ``until``, while the current participant awaits work
+        that does not depend on it (a camera frame rendering from a scene snapshot taken at the
+        exposure time). Time never passes ``until`` before the work is done, so the result is
+        the same as if time had stood still; the physics just overlaps the work."""
+        task = asyncio.current_task()
+        if task not in self._participants:
+            yield
+            return
+        self._background[task] = max(float(until), self._now)
+        asyncio.get_running_loop().call_soon(self._maybe_advance)
+        try:
+            yield
+        finally:
+            del self._background[task]
+            asyncio.get_running_loop().call_soon(self._maybe_advance)
+
     async def sleep_until(self, t: float) -> None:
         if t <= self._now:
             await asyncio.sleep(0)
@@ -128,21 +155,28 @@ class LockstepClock:
         return sum(1 for s in self._sleepers if s[3] and not s[2].done())
 
     def _maybe_advance(self) -> None:
-        """If all participants sleep, jump to the earliest deadline and wake who is due."""
-        if not self._participants or self._live_waiters() < len(self._participants):
+        """If all participants sleep (or work in the background), jump to the earliest deadline
+        — no further than the earliest background limit — and wake who is due."""
+        busy = len(self._participants) - len(self._background)
+        if not self._participants or self._live_waiters() < busy:
             return
         self._purge_cancelled()
-        if not self._sleepers:
+        if not self._sleepers and not self._background:
             return
-        t = self._sleepers[0][0]
+        t = self._sleepers[0][0] if self._sleepers else float("inf")
+        if self._background:
+            t = min(t, min(self._background.values()))
         if t > self._now:
             if self._advance is not None:
                 self._advance(t)
             self._now = t
+        woke = False
         while self._sleepers and self._sleepers[0][0] <= self._now:
             fut = heapq.heappop(self._sleepers)[2]
             if not fut.done():
                 fut.set_result(None)
-        # If only non-participants woke and they finish without sleeping again, nobody would
-        # re-check: look again once the woken tasks have run.
-        asyncio.get_running_loop().call_soon(self._maybe_advance)
+                woke = True
+        if woke:
+            # If only non-participants woke and they finish without sleeping again, nobody
+            # would re-check: look again once the woken tasks have run.
+            asyncio.get_running_loop().call_soon(self._maybe_advance)

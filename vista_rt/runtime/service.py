@@ -232,7 +232,10 @@ class Episode:
 
         async def tick(_: int) -> None:
             t0 = time.perf_counter()
-            frame = await self._read_frame(role, cam)
+            # In lockstep the simulated camera exposes now and renders while physics runs on;
+            # the frame must be in its ring by the time perception runs.
+            with self.clock.background(until=self.clock.now() + self.cfg.runtime.phases.perception):
+                frame = await self._read_frame(role, cam)
             if frame is None:
                 return
             ring.write(frame.t_host, color=frame.color, depth=frame.depth, seq=frame.seq, t_device=frame.t_device)
