@@ -97,8 +97,8 @@ runtime:
     command: 0.032                 # s
   staleness:                       # s, maximum age of each input before it counts as stale
     camera: 0.15                   # s, newest camera frame
-    arm_state: 0.05                # s, arm state (controller timestamp)
-    gripper_state: 0.1             # s, gripper state
+    arm_state: 0.1                 # s, arm state (two ticks; the ur3 backend also flags a stale controller clock)
+    gripper_state: 0.15            # s, gripper state
     perception: 0.15               # s, newest VDF
   watchdog:                        # escalation: hold -> stop (servo stop) -> protective stop (latched)
     overruns_before_stop: 3        # consecutive budget overruns that escalate to stop

@@ -71,8 +71,8 @@ class StalenessConfig(StrictModel):
     """Maximum age (s) of each input before it counts as stale."""
 
     camera: PosFloat = 0.15
-    arm_state: PosFloat = 0.05
-    gripper_state: PosFloat = 0.10
+    arm_state: PosFloat = 0.10  # two ticks: read once per tick (ur3 flags a stale controller clock itself)
+    gripper_state: PosFloat = 0.15
     perception: PosFloat = 0.15
 
 

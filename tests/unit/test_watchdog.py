@@ -126,7 +126,7 @@ def test_each_input_has_its_own_limit() -> None:
         t0 = r.clock.t
         for name in ("arm_state", "gripper_state", "perception", "camera.global"):
             r.wd.input_seen(name, t0)
-        r.clock.t = t0 + CFG.staleness.arm_state * 1.1  # only arm_state (50 ms) is stale
+        r.clock.t = t0 + CFG.staleness.arm_state * 1.1  # only arm_state is stale
         assert await r.wd.tick() == Level.HOLD
         assert len(r.wd.hold_reasons) == 1 and "arm_state" in r.wd.hold_reasons[0]
         with pytest.raises(ValueError, match="unknown watchdog input"):
