@@ -46,6 +46,9 @@ log = structlog.get_logger(__name__)
 # and the mocap target is interpolated linearly in between.
 CONTROL_PERIOD_S = 0.008
 DEFAULT_CALL_TIMEOUT_S = 0.1
+# In lockstep, virtual time stands still while a call is outstanding, so a wall-clock timeout
+# only has to unblock a call that really hangs; a short one would make results depend on load.
+LOCKSTEP_CALL_TIMEOUT_S = 2.0
 
 
 def _quat(mat: FloatArray) -> FloatArray:
@@ -431,7 +434,8 @@ class SimArm(Arm):
     def from_config(cls, name: str, cfg: SimArmConfig, ctx: BuildContext) -> Self:
         from hw.sim.world import world_from_context
 
-        return cls(name, cfg, world_from_context(ctx))
+        timeout = LOCKSTEP_CALL_TIMEOUT_S if ctx.lockstep else DEFAULT_CALL_TIMEOUT_S
+        return cls(name, cfg, world_from_context(ctx), call_timeout_s=timeout)
 
     @property
     def limits(self) -> ArmLimits:

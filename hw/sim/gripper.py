@@ -42,6 +42,9 @@ log = structlog.get_logger(__name__)
 T = TypeVar("T")
 
 DEFAULT_CALL_TIMEOUT_S = 0.1
+# In lockstep, virtual time stands still while a call is outstanding, so a wall-clock timeout
+# only has to unblock a call that really hangs; a short one would make results depend on load.
+LOCKSTEP_CALL_TIMEOUT_S = 2.0
 _MOVING_SPEED = 1e-3  # m/s
 
 
@@ -168,7 +171,8 @@ class SimGripper(Gripper):
     def from_config(cls, name: str, cfg: SimGripperConfig, ctx: BuildContext) -> Self:
         from hw.sim.world import world_from_context
 
-        return cls(name, cfg, world_from_context(ctx))
+        timeout = LOCKSTEP_CALL_TIMEOUT_S if ctx.lockstep else DEFAULT_CALL_TIMEOUT_S
+        return cls(name, cfg, world_from_context(ctx), call_timeout_s=timeout)
 
     @property
     def width_range(self) -> tuple[float, float]:

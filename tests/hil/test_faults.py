@@ -2,7 +2,10 @@
 stated bound, the stop command goes out within one tick of detection, no command leaves the
 safety guard after the trip, and the recording holds everything up to the trip.
 
-Bounds (episode time; tick = 50 ms, staleness limits and device timeout from config.yaml):
+Bounds (episode time; tick = 50 ms, staleness limits and device timeout from config.yaml).
+In lockstep, virtual time stands still while a call hangs (the wall-clock timeout is long, so
+that results never depend on machine load), so a hang is detected within one tick of
+episode time; in real time the bound adds ``device_timeout_s``.
 
 | fault                   | level           | detected within (from injection)               |
 |-------------------------|-----------------|-----------------------------------------------|
@@ -10,10 +13,10 @@ Bounds (episode time; tick = 50 ms, staleness limits and device timeout from con
 | camera frames freeze    | STOP            | stale_factor_stop * staleness.camera + 1 tick |
 | arm disconnects         | PROTECTIVE_STOP | 1 tick                                        |
 | arm protective stop     | PROTECTIVE_STOP | 1 tick                                        |
-| gripper times out       | STOP            | device_timeout_s + 1 tick                     |
+| gripper times out       | STOP            | device_timeout_s + 1 tick (lockstep: 1 tick)  |
 | policy returns NaN      | STOP            | rejects_before_stop ticks                     |
 | stage exceeds budget    | STOP            | overruns_before_stop ticks                    |
-| device call hangs       | STOP            | device_timeout_s + 1 tick                     |
+| device call hangs       | STOP            | device_timeout_s + 1 tick (lockstep: 1 tick)  |
 """
 
 from __future__ import annotations
@@ -103,13 +106,13 @@ def test_arm_protective_stop(tmp_path: Path) -> None:
 def test_gripper_times_out(tmp_path: Path) -> None:
     cfg = fault_cfg(tmp_path, "gripper_timeout")
     r = run(cfg)
-    check_trip(r, cfg, Level.STOP, cfg.runtime.watchdog.device_timeout_s + TICK, "gripper")
+    check_trip(r, cfg, Level.STOP, TICK, "gripper")
 
 
 def test_device_call_hangs(tmp_path: Path) -> None:
     cfg = fault_cfg(tmp_path, "device_hang", "gripper")
     r = run(cfg)
-    check_trip(r, cfg, Level.STOP, cfg.runtime.watchdog.device_timeout_s + TICK, "gripper")
+    check_trip(r, cfg, Level.STOP, TICK, "gripper")
 
 
 def test_policy_returns_nan(tmp_path: Path) -> None:

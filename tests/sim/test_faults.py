@@ -151,7 +151,8 @@ def test_device_hang_never_blocks_the_event_loop(target: str) -> None:
             with pytest.raises(HalTimeoutError):
                 await call
             elapsed = time.monotonic() - t0
-            assert 0.08 < elapsed < 1.0
+            limit = arm.call_timeout_s if target == "arm" else 0.1
+            assert 0.8 * limit < elapsed < limit + 1.0
             assert ticks - before >= 5  # the loop kept running while the device hung
             if target == "arm":
                 with pytest.raises(HalTimeoutError):  # its worker is still stuck

@@ -45,6 +45,7 @@ log = structlog.get_logger(__name__)
 
 T = TypeVar("T")
 
+LOCKSTEP_WALL_TIMEOUT_S = 2.0
 GRIPPER_DEADBAND = 1e-4  # m: smaller increments send no command (the device keeps its goal)
 _STATUS_CODE = {s: i for i, s in enumerate(TrackerStatus)}
 
@@ -129,7 +130,13 @@ class Episode:
         self.index = index
         self.seed = seed
         self.period = cfg.runtime.period
-        self.device_timeout = cfg.runtime.watchdog.device_timeout_s
+        # In lockstep virtual time stands still during a call, so wall-clock timeouts only
+        # unblock real hangs and are long; results must not depend on machine load.
+        self.device_timeout = (
+            max(cfg.runtime.watchdog.device_timeout_s, LOCKSTEP_WALL_TIMEOUT_S)
+            if clock.lockstep
+            else cfg.runtime.watchdog.device_timeout_s
+        )
         self.rings = Rings.create(hal.cameras, cfg.perception.n_points, cfg.runtime.ring_capacity)
         self.chunk: ActionChunk | None = None
         self.chunk_capture_t = float("nan")
@@ -250,10 +257,9 @@ class Episode:
 
     async def _read_frame(self, role: str, cam: Camera) -> RGBDFrame | None:
         try:
-            async with asyncio.timeout(self.device_timeout + self.period):
-                return await cam.read(
-                    timeout=self.period if getattr(self.clock, "lockstep", False) else self.period * 2
-                )
+            read_timeout = self.device_timeout if self.clock.lockstep else self.period * 2
+            async with asyncio.timeout(read_timeout + self.period):
+                return await cam.read(timeout=read_timeout)
         except (TimeoutError, HalTimeoutError):
             # No new frame: the watchdog judges the stream by the age of the last frame.
             return None
