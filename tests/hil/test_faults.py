@@ -124,7 +124,15 @@ def test_policy_returns_nan(tmp_path: Path) -> None:
 
 
 def test_stage_exceeds_its_budget(tmp_path: Path) -> None:
-    cfg = make_config(tmp_path, runtime__watchdog__enforce_budgets="always")
+    # only the policy may overrun: the other stages get the whole tick (a loaded CI machine
+    # must not make them the first to overrun)
+    cfg = make_config(
+        tmp_path,
+        runtime__watchdog__enforce_budgets="always",
+        runtime__budgets__camera=0.045,
+        runtime__budgets__perception=0.045,
+        runtime__budgets__command=0.045,
+    )
     slow = cfg.runtime.budgets.policy * 1.6
     r = run(cfg, lambda inner: FaultyPolicy(inner, AT, "slow", sleep_s=slow))
     n = cfg.runtime.watchdog.overruns_before_stop

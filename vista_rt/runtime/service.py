@@ -21,7 +21,7 @@ from __future__ import annotations
 import asyncio
 import time
 import zlib
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar
 
@@ -152,19 +152,29 @@ class Episode:
         self._t_start = 0.0
         self._trip_t: float | None = None
         self.overruns: dict[str, int] = {}
+        self._hung: set[str] = set()  # devices whose call timed out this episode
         self._tracker_status: TrackerStatus | None = None
         mode = cfg.runtime.watchdog.enforce_budgets
         self.enforce_budgets = mode == "always" or (mode == "realtime" and not clock.lockstep)
 
     # ------------------------------------------------------------------ device calls
-    async def _call(self, source: str, coro: Awaitable[T]) -> T | None:
-        """Await a device call with the device timeout; report failures to the watchdog."""
+    async def _call(self, source: str, coro: Coroutine[Any, Any, T]) -> T | None:
+        """Await a device call with the device timeout; report failures to the watchdog.
+
+        A device whose call timed out is treated as hung for the rest of the episode: it is
+        not called again (its state goes stale), so one hang costs one timeout, not one per tick.
+        """
+        if source in self._hung:
+            coro.close()
+            return None
         try:
             async with asyncio.timeout(self.device_timeout):
                 return await coro
         except TimeoutError:
+            self._hung.add(source)
             self._report(source, "timeout", f"call did not return within {self.device_timeout:.3f} s")
         except HalTimeoutError as exc:
+            self._hung.add(source)
             self._report(source, "timeout", str(exc))
         except ProtectiveStopError as exc:
             self.watchdog.report_fault(source, "protective_stop", str(exc), Level.PROTECTIVE_STOP)
