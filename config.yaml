@@ -109,6 +109,7 @@ runtime:
     enforce_budgets: realtime      # always | realtime | never: where budget overruns escalate (in lockstep,
                                    #   compute time does not move the virtual clock: overruns are only counted)
   ring_capacity: 64                # entries per ring buffer (4..4096)
+  latency_file: null              # tools/calibrate_latency.py output: capture/state times corrected, commands sent early (null: all 0)
 
 # ---------------------------------------------------------------------------- safety guard
 safety:

@@ -17,6 +17,7 @@ from hw.interfaces import Hal
 from hw.registry import BuildContext, build_hal
 from hw.types import EdgeGroundTruth
 from vista_rt.config import Config
+from vista_rt.latency import NO_CALIBRATION, LatencyError, load_latency
 from vista_rt.perception.base import Perception
 from vista_rt.perception.oracle import OraclePerception
 from vista_rt.policy.base import Policy
@@ -119,7 +120,9 @@ async def open_hal(cfg: Config, clock: Clock, task: Task | None = None) -> Async
     hal = build_hal(ctx)
     world = sim_world(hal)
     async with contextlib.AsyncExitStack() as stack:
-        for dev in hal.devices():
+        # the arm opens last: its robot-side watchdog runs from open on, and nothing kicks it
+        # while slower devices (a RealSense pipeline takes ~1 s) are still starting
+        for dev in sorted(hal.devices(), key=lambda d: d.kind == "arm"):
             await stack.enter_async_context(dev)
         if world is not None:
             if isinstance(clock, LockstepClock):
@@ -147,6 +150,16 @@ async def run_episodes(cfg: Config, *, on_result: Any = None) -> RunSummary:
         recorder = Recorder.for_run(cfg)
         summary.recording = str(recorder.path)
     task = get_task(cfg.task.name)
+    latency = NO_CALIBRATION
+    if cfg.runtime.latency_file is not None:
+        try:
+            latency = load_latency(cfg.runtime.latency_file)
+        except LatencyError as exc:
+            raise SetupError(str(exc)) from exc
+        for line in latency.mismatches(cfg.hal):
+            if not cfg.hal.is_sim:
+                raise SetupError(f"runtime.latency_file: {line} (recalibrate with tools/calibrate_latency.py)")
+            log.warning("latency.mismatch", detail=line)
     try:
         async with open_hal(cfg, clock, task) as hal:
             world = sim_world(hal)
@@ -200,6 +213,7 @@ async def run_episodes(cfg: Config, *, on_result: Any = None) -> RunSummary:
                     sink=sink,
                     index=i,
                     seed=seed,
+                    latency=latency,
                 )
                 current["ep"] = ep
                 result = await ep.run()

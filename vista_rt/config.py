@@ -98,6 +98,9 @@ class RuntimeConfig(StrictModel):
     staleness: StalenessConfig = StalenessConfig()
     watchdog: WatchdogConfig = WatchdogConfig()
     ring_capacity: Annotated[int, Field(ge=4, le=4096)] = 64
+    # per-device latencies measured by tools/calibrate_latency.py: capture and state times are
+    # corrected by them, commands are sent early by them (none: all 0)
+    latency_file: Path | None = None
 
     @property
     def period(self) -> float:

@@ -32,6 +32,7 @@ from hw.errors import HalConnectionError, HalError, HalTimeoutError, NotApproved
 from hw.interfaces import Camera, Hal
 from hw.types import ArmState, DeviceFault, GripperState, RGBDFrame, RobotMode, SafetyMode, Waypoint
 from vista_rt.config import Config
+from vista_rt.latency import NO_CALIBRATION, LatencyCalibration
 from vista_rt.perception.base import Perception, PerceptionOutput, TrackerStatus
 from vista_rt.policy.base import ActionChunk, CameraView, Observation, Policy
 from vista_rt.runtime.clock import Clock
@@ -116,6 +117,7 @@ class Episode:
         sink: EpisodeSink | None = None,
         index: int = 0,
         seed: int = 0,
+        latency: LatencyCalibration = NO_CALIBRATION,
     ) -> None:
         self.cfg = cfg
         self.hal = hal
@@ -129,6 +131,9 @@ class Episode:
         self.sink = sink
         self.index = index
         self.seed = seed
+        self.latency = latency
+        self.arm_lead = latency.command_lead("arm")
+        self.gripper_lead = latency.command_lead("gripper")
         self.period = cfg.runtime.period
         # In lockstep virtual time stands still during a call, so wall-clock timeouts only
         # unblock real hangs and are long; results must not depend on machine load.
@@ -211,8 +216,9 @@ class Episode:
         self.stats.stage("state").add(time.perf_counter() - t0)
 
     def _write_arm(self, s: ArmState) -> None:
+        t = self.latency.correct_state_time("arm", s.t_host)
         self.rings.arm.write(
-            s.t_host,
+            t,
             tcp_pose=s.tcp_pose,
             joints=s.joints,
             tcp_speed=s.tcp_speed,
@@ -224,7 +230,7 @@ class Episode:
         )
         if s.connected:
             # age on the runtime clock; a controller timestamp that stops advancing is a frozen stream
-            self.watchdog.input_seen("arm_state", s.t_host, hash(s.t_controller))
+            self.watchdog.input_seen("arm_state", t, hash(s.t_controller))
         if s.safety_mode == SafetyMode.PROTECTIVE_STOP:
             self.watchdog.report_fault("arm", "protective_stop", "arm reports a protective stop", Level.PROTECTIVE_STOP)
         elif not s.safety_mode.allows_motion:
@@ -235,10 +241,9 @@ class Episode:
             self.watchdog.report_fault("arm", "program_stopped", "arm control script not running", Level.STOP)
 
     def _write_gripper(self, s: GripperState) -> None:
-        self.rings.gripper.write(
-            s.t_host, width=s.width, speed=s.speed, force=s.force, moving=s.moving, fault=int(s.fault)
-        )
-        self.watchdog.input_seen("gripper_state", s.t_host)
+        t = self.latency.correct_state_time("gripper", s.t_host)
+        self.rings.gripper.write(t, width=s.width, speed=s.speed, force=s.force, moving=s.moving, fault=int(s.fault))
+        self.watchdog.input_seen("gripper_state", t)
         if s.fault != 0:
             self.watchdog.report_fault(
                 "gripper", "fault", f"gripper fault {s.fault.name}: {s.fault_detail}", Level.STOP
@@ -255,11 +260,12 @@ class Episode:
                 frame = await self._read_frame(role, cam)
             if frame is None:
                 return
-            ring.write(frame.t_host, color=frame.color, depth=frame.depth, seq=frame.seq, t_device=frame.t_device)
+            t_cap = self.latency.correct_capture_time(role, frame.t_host)
+            ring.write(t_cap, color=frame.color, depth=frame.depth, seq=frame.seq, t_device=frame.t_device)
             digest = frame_digest(frame)
-            self.watchdog.input_seen(f"camera.{role}", frame.t_host, digest)
+            self.watchdog.input_seen(f"camera.{role}", t_cap, digest)
             self.stats.stage(f"camera.{role}").add(time.perf_counter() - t0)
-            capture = max(0.0, self.clock.now() - frame.t_host)
+            capture = max(0.0, self.clock.now() - t_cap)
             self.stats.stage("capture").add(capture)
             self._heartbeat("camera", capture)
 
@@ -453,7 +459,8 @@ class Episode:
         use_policy = level == Level.OK or policy_hold
         hold = self._hold_waypoints(now)
         if use_policy:
-            times = chunk.times()
+            # sent early by the arm's measured command latency, so that motion happens on time
+            times = chunk.times() - self.arm_lead
             keep = times > now
             self.late_actions += int(np.sum(times <= now - self.period / 2))
             waypoints = tuple(
@@ -480,7 +487,7 @@ class Episode:
             sent_arm = True
             level = self.watchdog.level
         if level == Level.OK:
-            idx = chunk.index_at(now)
+            idx = chunk.index_at(now + self.gripper_lead)
             if idx is not None:
                 t_act = float(chunk.times()[idx])
                 if t_act > self._last_gripper_action_t:
