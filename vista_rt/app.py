@@ -23,7 +23,7 @@ from vista_rt.perception.oracle import OraclePerception
 from vista_rt.policy.base import Policy
 from vista_rt.policy.scripted import scripted_grasp_for
 from vista_rt.runtime.clock import Clock, LockstepClock, RealClock
-from vista_rt.runtime.service import Episode, EpisodeResult, EpisodeSink, Evaluator
+from vista_rt.runtime.service import Episode, EpisodeResult, EpisodeSink, Evaluator, FrameFilter
 from vista_rt.runtime.stats import StageTable
 from vista_rt.safety.guard import SafetyGuard
 from vista_rt.safety.watchdog import Level, Watchdog
@@ -139,7 +139,7 @@ class _NullSink:
         return None
 
 
-async def run_episodes(cfg: Config, *, on_result: Any = None) -> RunSummary:
+async def run_episodes(cfg: Config, *, on_result: Any = None, frame_filter: FrameFilter | None = None) -> RunSummary:
     clock = make_clock(cfg)
     summary = RunSummary()
     wall0 = time.perf_counter()
@@ -214,6 +214,7 @@ async def run_episodes(cfg: Config, *, on_result: Any = None) -> RunSummary:
                     index=i,
                     seed=seed,
                     latency=latency,
+                    frame_filter=frame_filter,
                 )
                 current["ep"] = ep
                 result = await ep.run()
@@ -264,8 +265,17 @@ def format_result(r: EpisodeResult) -> str:
 def run(cfg: Config, console: Any) -> int:
     """Entry point of ``vista-rt run``; returns the process exit code."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    from vista_rt.evaluation import prepare, results_table
+
     try:
-        summary = asyncio.run(run_episodes(cfg, on_result=lambda r: console.line(format_result(r))))
+        prep = prepare(cfg)  # task, variants and disturbance checked; camera disturbances applied
+    except ValueError as exc:
+        console.error(str(exc))
+        return EXIT_USAGE
+    try:
+        summary = asyncio.run(
+            run_episodes(prep.config, on_result=lambda r: console.line(format_result(r)), **prep.run_kwargs)
+        )
     except SetupError as exc:
         console.error(str(exc))
         return EXIT_USAGE
@@ -277,6 +287,8 @@ def run(cfg: Config, console: Any) -> int:
         return EXIT_HAL
     ok = sum(r.success for r in summary.results)
     console.line(f"{ok}/{len(summary.results)} episodes succeeded in {summary.wall_s:.1f} s wall time")
+    if summary.results:
+        console.line(results_table(prep.task, summary.results, prep.variants))
     if summary.recording:
         console.line(f"recording: {summary.recording}")
     console.line("latency (ms):")

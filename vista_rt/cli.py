@@ -243,6 +243,11 @@ def build_parser(console: Console | None = None) -> _Parser:
     )
     cal.add_argument("--out", type=Path, metavar="PATH", help="calibration file (default: perception.calibration_file)")
     cal.set_defaults(handler=cmd_calibrate)
+
+    from vista_rt import evaluation, record
+
+    evaluation.add_eval_parser(sub, parents=[common], console=console).set_defaults(handler=cmd_eval)
+    record.add_record_parser(sub, parents=[common], console=console).set_defaults(handler=cmd_record)
     return parser
 
 
@@ -327,6 +332,18 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
         "vista_rt.app", "'run' needs the runtime service (vista_rt.app), not installed in this build"
     )
     return int(app.run(cfg, console))
+
+
+def cmd_eval(args: argparse.Namespace, console: Console) -> int:
+    from vista_rt import evaluation
+
+    return evaluation.cmd_eval(args, _load(args, evaluation.eval_config_updates(args)), console)
+
+
+def cmd_record(args: argparse.Namespace, console: Console) -> int:
+    from vista_rt import record
+
+    return record.cmd_record(args, _load(args, record.record_config_updates(args)), console)
 
 
 def cmd_config_show(args: argparse.Namespace, console: Console) -> int:

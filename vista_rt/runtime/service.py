@@ -51,6 +51,14 @@ GRIPPER_DEADBAND = 1e-4  # m: smaller increments send no command (the device kee
 _STATUS_CODE = {s: i for i, s in enumerate(TrackerStatus)}
 
 
+class FrameFilter(Protocol):
+    """Transforms camera frames on their way into the rings (camera-level disturbances)."""
+
+    def reset(self, seed: int) -> None: ...
+
+    def apply(self, role: str, frame: RGBDFrame) -> RGBDFrame: ...
+
+
 class EpisodeSink(Protocol):
     """Where an episode's records go (the zarr recorder's episode writer)."""
 
@@ -118,6 +126,7 @@ class Episode:
         index: int = 0,
         seed: int = 0,
         latency: LatencyCalibration = NO_CALIBRATION,
+        frame_filter: FrameFilter | None = None,
     ) -> None:
         self.cfg = cfg
         self.hal = hal
@@ -132,6 +141,7 @@ class Episode:
         self.index = index
         self.seed = seed
         self.latency = latency
+        self.frame_filter = frame_filter  # camera-level disturbances (occlusion, noise)
         self.arm_lead = latency.command_lead("arm")
         self.gripper_lead = latency.command_lead("gripper")
         self.period = cfg.runtime.period
@@ -260,6 +270,8 @@ class Episode:
                 frame = await self._read_frame(role, cam)
             if frame is None:
                 return
+            if self.frame_filter is not None:
+                frame = self.frame_filter.apply(role, frame)
             t_cap = self.latency.correct_capture_time(role, frame.t_host)
             ring.write(t_cap, color=frame.color, depth=frame.depth, seq=frame.seq, t_device=frame.t_device)
             digest = frame_digest(frame)
@@ -623,6 +635,8 @@ class Episode:
         lat = self.stats
         self.policy.reset(self.seed)
         self.perception.reset()
+        if self.frame_filter is not None:
+            self.frame_filter.reset(self.seed)
         self._t_start = self.clock.now()
         wall0 = time.perf_counter()
         # inputs that never deliver must go stale, not unnoticed
