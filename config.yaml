@@ -150,7 +150,7 @@ policy:
 # ---------------------------------------------------------------------------- task
 task:
   name: grasping                   # grasping | cap-unscrewing | calligraphy
-  time_limit_s: 12.0               # s per episode
+  time_limit_s: null              # s, episode time limit; null: the task's own (grasping 12, cap-unscrewing 40, calligraphy 30)
   lift_height: 0.08                # m above the grasp height that counts as lifted
   variants: []                     # variants each episode draws from (seeded): task-specific names, or
                                    #   seen / unseen (the paper's training and held-out sets); []: the task's default set

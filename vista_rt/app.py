@@ -215,6 +215,7 @@ async def run_episodes(cfg: Config, *, on_result: Any = None, frame_filter: Fram
                     seed=seed,
                     latency=latency,
                     frame_filter=frame_filter,
+                    time_limit_s=task.time_limit_s,
                 )
                 current["ep"] = ep
                 result = await ep.run()

@@ -162,7 +162,7 @@ class LoggingConfig(StrictModel):
 
 class TaskConfig(StrictModel):
     name: Literal["grasping", "cap-unscrewing", "calligraphy"] = "grasping"
-    time_limit_s: PosFloat = 12.0
+    time_limit_s: PosFloat | None = None  # s; None: the task's own limit
     lift_height: PosFloat = 0.08  # m above the grasp height that counts as lifted
     # Variants each episode draws from (seeded): task-specific names, or "seen" / "unseen"
     # (the paper's training and held-out sets). Empty: the task's default set.

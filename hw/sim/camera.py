@@ -400,14 +400,21 @@ class SimCamera(Camera):
         with w.lock:
             snap = self._r().snapshot()
         self._rendering = True
+        started = False
 
         def job() -> RGBDFrame:
+            nonlocal started
+            started = True
             try:
                 return self._capture(snap)
             finally:
                 self._rendering = False
 
-        frame = await worker.call(job, timeout, "read")
+        try:
+            frame = await worker.call(job, timeout, "read")
+        finally:
+            if not started:  # cancelled before it ran: the shared scene is free again
+                self._rendering = False
         self._last_read_seq = frame.seq
         return frame
 

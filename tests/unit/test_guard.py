@@ -35,10 +35,10 @@ def make_guard(cfg: SafetyConfig = CFG) -> SafetyGuard:
     return SafetyGuard(cfg, ArmLimits(), G_RANGE, gripper_max_speed=0.1, gripper_max_force=40.0)
 
 
-def arm_state(pose: np.ndarray) -> ArmState:
+def arm_state(pose: np.ndarray, t: float = 0.0) -> ArmState:
     return ArmState(
-        t_controller=0.0,
-        t_host=0.0,
+        t_controller=t,
+        t_host=t,
         tcp_pose=np.asarray(pose, dtype=np.float64),
         joints=np.zeros(6),
         tcp_speed=np.zeros(6),
@@ -255,7 +255,7 @@ def arm_cases(draw: st.DrawFn, inside: bool = True) -> tuple[np.ndarray, float, 
 @given(arm_cases())
 def test_property_arm_limits_hold_exactly(case: tuple[np.ndarray, float, list[Waypoint]]) -> None:
     start, now, wps = case
-    v = make_guard().approve_arm(wps, arm_state(start), now)
+    v = make_guard().approve_arm(wps, arm_state(start, now), now)
     if all(w.t <= now for w in wps):
         assert v.approved is None
         return
@@ -270,7 +270,7 @@ def test_property_arm_limits_hold_exactly(case: tuple[np.ndarray, float, list[Wa
 @given(arm_cases(inside=False))
 def test_property_outside_start_never_moves_farther_out(case: tuple[np.ndarray, float, list[Waypoint]]) -> None:
     start, now, wps = case
-    v = make_guard().approve_arm(wps, arm_state(start), now)
+    v = make_guard().approve_arm(wps, arm_state(start, now), now)
     if v.command is None:
         return
     _, poses = poses_of(v.command)
@@ -380,3 +380,19 @@ def test_arm_limits_tighter_than_config_win() -> None:
     v = slow.approve_arm([wp(0.1, target)], arm_state(HOME), 0.0)
     assert v.command is not None
     assert v.command.waypoints[0].pose[0] - HOME[0] == pytest.approx(0.01, rel=1e-6)
+
+
+def test_first_segment_is_timed_from_the_measurement() -> None:
+    """The state is up to a tick old: the arm has from the measurement, not from now, to cover
+    the first segment, so an old state allows the matching (not a larger) speed."""
+    g = make_guard()
+    v_max = g.cfg.max_tcp_speed
+    far = HOME.copy()
+    far[0] += 0.5
+    fresh = g.approve_arm([wp(1.1, far)], arm_state(HOME, 1.0), now=1.0)
+    old = g.approve_arm([wp(1.1, far)], arm_state(HOME, 0.97), now=1.0)
+    assert fresh.command is not None and old.command is not None
+    d_fresh = float(np.linalg.norm(fresh.command.waypoints[0].pose[:3] - HOME[:3]))
+    d_old = float(np.linalg.norm(old.command.waypoints[0].pose[:3] - HOME[:3]))
+    assert d_fresh == pytest.approx(v_max * 0.1, rel=1e-6)
+    assert d_old == pytest.approx(v_max * 0.13, rel=1e-6)

@@ -127,6 +127,7 @@ class Episode:
         seed: int = 0,
         latency: LatencyCalibration = NO_CALIBRATION,
         frame_filter: FrameFilter | None = None,
+        time_limit_s: float = 12.0,
     ) -> None:
         self.cfg = cfg
         self.hal = hal
@@ -142,6 +143,7 @@ class Episode:
         self.seed = seed
         self.latency = latency
         self.frame_filter = frame_filter  # camera-level disturbances (occlusion, noise)
+        self.time_limit_s = cfg.task.time_limit_s if cfg.task.time_limit_s is not None else time_limit_s
         self.arm_lead = latency.command_lead("arm")
         self.gripper_lead = latency.command_lead("gripper")
         self.period = cfg.runtime.period
@@ -579,8 +581,8 @@ class Episode:
             if now - self._trip_t >= 0.5:
                 ev = self.watchdog.last_event
                 self._finish(f"safety {self.watchdog.level.name}: {ev.reason if ev else ''}")
-        if now - self._t_start >= self.cfg.task.time_limit_s:
-            self._finish(f"time limit {self.cfg.task.time_limit_s:.1f} s reached")
+        if now - self._t_start >= self.time_limit_s:
+            self._finish(f"time limit {self.time_limit_s:.1f} s reached")
 
     def _recorder_tick(self, _: int) -> None:
         sink = self.sink

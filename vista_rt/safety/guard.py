@@ -184,7 +184,11 @@ class SafetyGuard:
         clipped = np.clip(pos, self._box_lo, self._box_hi)
         if np.any(clipped != pos):
             clamps.append("workspace")
-        out_pos, out_rot, n_keep = self._limit_path(p0, ts, now, clipped, poses[:, 3:], clamps)
+        # The first segment starts where and when the arm was measured (the state is up to a
+        # tick old), not at ``now``: that is the time the arm has to cover the distance.
+        t_meas = float(measured.t_host)
+        t_start = t_meas if math.isfinite(t_meas) and t_meas <= now else now
+        out_pos, out_rot, n_keep = self._limit_path(p0, ts, t_start, clipped, poses[:, 3:], clamps)
         out = tuple(Waypoint(t=float(ts[i]), pose=np.concatenate([out_pos[i], out_rot[i]])) for i in range(n_keep))
         return Verdict(approved=self._approve(ServoCommand(waypoints=out)), clamps=_dedup(clamps))
 

@@ -26,6 +26,8 @@ if TYPE_CHECKING:
 
 TASKS: dict[str, str] = {
     "grasping": "vista_rt.tasks.grasping:GraspingTask",
+    "calligraphy": "vista_rt.tasks.calligraphy:CalligraphyTask",
+    "cap-unscrewing": "vista_rt.tasks.cap:CapUnscrewingTask",
 }
 
 
@@ -48,7 +50,14 @@ class TaskEvaluator(Protocol):
 
 class Task(Protocol):
     name: str
-    metrics: Sequence[MetricSpec]
+
+    @property
+    def metrics(self) -> Sequence[MetricSpec]: ...
+
+    @property
+    def time_limit_s(self) -> float:
+        """Episode time limit when ``task.time_limit_s`` is not set."""
+        ...
 
     def variant_names(self) -> Sequence[str]:
         """Every variant (object, cap diameter, brush + platform, ...) the task can draw."""
