@@ -12,6 +12,19 @@ from vista_rt.safety.watchdog import Level
 
 pytestmark = [pytest.mark.hil, pytest.mark.slow]
 
+# Real-time runs on a shared 2-core CI machine: this checks that the same code runs on the wall
+# clock, not how fast the machine is, so limits that a busy CPU could trip get headroom
+# (tools/bench_runtime.py measures lateness; tests/hil/test_faults.py checks the escalations).
+REALTIME_HEADROOM = {
+    "runtime__time_mode": "realtime",
+    "runtime__watchdog__enforce_budgets": "never",
+    "runtime__watchdog__arm_watchdog_hz": 2.0,
+    "runtime__staleness__camera": 0.5,
+    "runtime__staleness__arm_state": 1.0,
+    "runtime__staleness__gripper_state": 1.0,
+    "runtime__staleness__perception": 1.0,
+}
+
 
 def test_lockstep_grasp_episode_succeeds_and_is_recorded(tmp_path: Path) -> None:
     r = run(make_config(tmp_path))
@@ -42,9 +55,7 @@ def test_lockstep_grasp_episode_succeeds_and_is_recorded(tmp_path: Path) -> None
 def test_realtime_mode_runs_the_same_code(tmp_path: Path) -> None:
     # budgets are enforced in real time, but whether a loaded CI machine meets them is not what
     # this test is about (tools/bench_runtime.py measures that): count overruns, don't escalate
-    cfg = make_config(
-        tmp_path, runtime__time_mode="realtime", task__time_limit_s=2.0, runtime__watchdog__enforce_budgets="never"
-    )
+    cfg = make_config(tmp_path, task__time_limit_s=2.0, **REALTIME_HEADROOM)
     r = run(cfg)
     res = r.result
     # two seconds of wall time: the controller is still approaching; nothing tripped

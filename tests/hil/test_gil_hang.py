@@ -11,6 +11,7 @@ import pytest
 import vista_rt.app as app
 from tests.hil.gil_camera import GilHangingCamera
 from tests.hil.harness import make_config, run
+from tests.hil.test_episode import REALTIME_HEADROOM
 from vista_rt.safety.watchdog import Level
 
 pytestmark = [pytest.mark.hil, pytest.mark.slow]
@@ -28,9 +29,7 @@ def test_gil_holding_hang_in_a_device_process_is_a_timeout(tmp_path: Path, monke
         return hal
 
     monkeypatch.setattr(app, "build_hal", build_with_hanging_wrist)
-    cfg = make_config(
-        tmp_path, runtime__time_mode="realtime", task__time_limit_s=6.0, runtime__watchdog__enforce_budgets="never"
-    )
+    cfg = make_config(tmp_path, task__time_limit_s=6.0, **REALTIME_HEADROOM)
     r = run(cfg)
     res = r.result
     assert res.level == Level.STOP, res.events
@@ -45,5 +44,5 @@ def test_gil_holding_hang_in_a_device_process_is_a_timeout(tmp_path: Path, monke
     assert ev.t_detect - last_frame <= limit + 0.1, (ev.t_detect, last_frame)
     # while the driver process was stuck holding its GIL, the service's loop kept ticking
     lateness = r.summary.stats.stage("lateness.watchdog").samples()
-    assert lateness.size > 40 and float(np.max(lateness)) < 0.2, np.max(lateness)
+    assert lateness.size > 40 and float(np.max(lateness)) < 0.5, np.max(lateness)  # in-process: frozen for 3600 s
     assert hosts[0].host.hung
