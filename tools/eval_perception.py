@@ -1,0 +1,137 @@
+"""Accuracy of the vision perception against sim ground truth on a held-out seeded set.
+
+Held out: seeds from another range than training and the complementary hue bands for every
+colour (tools/train_segnet.py ``split="eval"``), so object colours, lighting and poses are not
+in the training set. For each condition (clean; 30% of the wrist view occluded by a patch
+near the camera; depth holes) the engine runs over every episode in order and reports:
+
+* VDF error (mm) p50/p95 per channel against the oracle VDF (frames where the tracker is valid),
+* contact detection ``c_t > 0.5`` against ground-truth finger contact: precision, recall, F1,
+  and the detection delay in frames (first contact frame to first detection, per episode);
+  the oracle's own detection is printed as the reference.
+
+    MUJOCO_GL=egl .venv/bin/python tools/eval_perception.py --episodes 6
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from train_segnet import EVAL_SEED0, Capture, capture
+
+
+def occlude(color: np.ndarray, depth: np.ndarray, rng: np.random.Generator, frac: float) -> tuple[
+    np.ndarray, np.ndarray
+]:
+    h, w = depth.shape
+    ph = int(h * rng.uniform(0.45, 0.8))
+    pw = min(w, int(frac * h * w / ph))
+    y0, x0 = int(rng.integers(0, h - ph + 1)), int(rng.integers(0, w - pw + 1))
+    c, d = color.copy(), depth.copy()
+    c[y0 : y0 + ph, x0 : x0 + pw] = rng.integers(0, 255, 3, dtype=np.uint8)
+    d[y0 : y0 + ph, x0 : x0 + pw] = 0.03
+    return c, d
+
+
+def holes(depth: np.ndarray, rng: np.random.Generator, frac: float) -> np.ndarray:
+    h, w = depth.shape
+    blocks = rng.random((h // 8 + 1, w // 8 + 1)) < frac
+    d = depth.copy()
+    d[np.kron(blocks, np.ones((8, 8), dtype=bool))[:h, :w]] = 0.0
+    return d
+
+
+def run_condition(cap: Capture, condition: str, seed: int) -> dict[str, float]:
+    from vista_rt.config import EnergyConfig
+    from vista_rt.perception.engine import VisionPerception, load_segnet
+
+    model = load_segnet()
+    eng = VisionPerception(model, cap.K, cap.T_G_cam, cap.samples[0].oracle_vdf.shape[0], EnergyConfig())
+    rng = np.random.default_rng(seed)
+    errs, pred, truth, oracle_pred, delays, o_delays = [], [], [], [], [], []
+    episode = None
+    first_true = first_det = first_odet = None
+    for i, s in enumerate(cap.samples):
+        if s.episode != episode:
+            if episode is not None and first_true is not None:
+                delays.append((first_det if first_det is not None else i) - first_true)
+                o_delays.append((first_odet if first_odet is not None else i) - first_true)
+            episode = s.episode
+            eng.reset()
+            first_true = first_det = first_odet = None
+        color, depth = s.color, s.depth
+        if condition == "occluded":
+            # one occluder per episode, in the same place on every frame
+            color, depth = occlude(color, depth, np.random.default_rng([seed, s.episode]), 0.30)
+        elif condition == "depth-holes":
+            depth = holes(depth, rng, 0.05)
+        from hw.types import RGBDFrame
+
+        out = eng.process(RGBDFrame(i, 0.0, 0.0, color, depth, "eval"), s.gripper, 0.0)
+        if out.valid:
+            errs.append(np.abs(out.vdf - s.oracle_vdf) * 1000.0)
+        det, tru, odet = out.c_t > 0.5, bool(s.gt.in_contact), s.oracle_c > 0.5
+        pred.append(det)
+        truth.append(tru)
+        oracle_pred.append(odet)
+        k = i
+        if tru and first_true is None:
+            first_true = k
+        if det and first_true is not None and first_det is None:
+            first_det = k
+        if odet and first_true is not None and first_odet is None:
+            first_odet = k
+    if first_true is not None:
+        delays.append((first_det if first_det is not None else len(cap.samples)) - first_true)
+        o_delays.append((first_odet if first_odet is not None else len(cap.samples)) - first_true)
+    e = np.concatenate([x[None] for x in errs]) if errs else np.full((1, 1, 4), np.nan)
+    res: dict[str, float] = {"valid_frac": len(errs) / len(cap.samples)}
+    for c, name in enumerate(("dxL", "dzL", "dxR", "dzR")):
+        res[f"p50_{name}"] = float(np.percentile(e[:, :, c], 50))
+        res[f"p95_{name}"] = float(np.percentile(e[:, :, c], 95))
+    for tag, p in (("", pred), ("oracle_", oracle_pred)):
+        pa, ta = np.array(p), np.array(truth)
+        tp, fp, fn = int(np.sum(pa & ta)), int(np.sum(pa & ~ta)), int(np.sum(~pa & ta))
+        prec = tp / max(tp + fp, 1)
+        rec = tp / max(tp + fn, 1)
+        res[f"{tag}precision"], res[f"{tag}recall"] = prec, rec
+        res[f"{tag}f1"] = 2 * prec * rec / max(prec + rec, 1e-9)
+    res["delay_frames"] = float(np.mean(delays)) if delays else float("nan")
+    res["oracle_delay_frames"] = float(np.mean(o_delays)) if o_delays else float("nan")
+    return res
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", type=int, default=6)
+    ap.add_argument("--seed", type=int, default=7)
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(2)
+    print(f"capturing {args.episodes} held-out episodes (seeds {EVAL_SEED0}+, eval hue bands) ...", flush=True)
+    cap = capture(args.episodes, EVAL_SEED0, "eval", every=1, progress=False)
+    print(f"{len(cap.samples)} frames, {sum(s.gt.in_contact for s in cap.samples)} in contact", flush=True)
+    for cond in ("clean", "occluded", "depth-holes"):
+        r = run_condition(cap, cond, args.seed)
+        print(f"\n== {cond} (tracker valid on {100 * r['valid_frac']:.0f}% of frames)")
+        print("VDF error mm   " + "  ".join(f"{n}: p50 {r['p50_' + n]:.3f} p95 {r['p95_' + n]:.3f}" for n in
+                                            ("dxL", "dzL", "dxR", "dzR")))
+        print(
+            f"contact c_t>0.5: precision {r['precision']:.3f} recall {r['recall']:.3f} F1 {r['f1']:.3f} "
+            f"delay {r['delay_frames']:.2f} frames | oracle F1 {r['oracle_f1']:.3f} "
+            f"delay {r['oracle_delay_frames']:.2f}"
+        )
+    print("\ngoals: VDF p95 <= 1.0 mm; F1 >= 0.95; delay <= 2 frames; F1 >= 0.9 occluded")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
