@@ -25,7 +25,6 @@ from vista_rt.evaluation import (
     eval_config_updates,
     format_table,
     results_table,
-    runtime_applies_frame_filters,
     summarize,
     write_report,
 )
@@ -216,14 +215,10 @@ def test_unknown_policy_is_exit_2(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_frame_filter_disturbances_run_through_the_runtime_hook_or_are_refused(tmp_path: Path) -> None:
+def test_frame_filter_disturbances_run_through_the_runtime_hook(tmp_path: Path) -> None:
     code, _, err = run_cli(["--episodes", "1", "--disturbance", "occlusion", "--out", str(tmp_path), "--name", "o"])
-    if runtime_applies_frame_filters():
-        assert code == 0, err
-        assert json.loads((tmp_path / "o" / "results.json").read_text())["disturbance"] == "occlusion"
-    else:  # refused up front, not silently run undisturbed
-        assert code == 2 and "frame-filter hook" in err
-        assert not (tmp_path / "o" / "results.json").exists()
+    assert code == 0, err
+    assert json.loads((tmp_path / "o" / "results.json").read_text())["disturbance"] == "occlusion"
 
 
 def test_episodes_zero_is_a_usage_error() -> None:
