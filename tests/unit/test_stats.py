@@ -72,6 +72,7 @@ def test_table_format_and_order() -> None:
 
 
 def test_log_emits_one_event_per_stage() -> None:
+    structlog.reset_defaults()  # an earlier test (the CLI's) may have configured a level filter
     t = StageTable()
     t.stage("capture").add(0.002)
     t.stage("tick_lateness").add(0.0005)
