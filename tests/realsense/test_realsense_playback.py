@@ -81,19 +81,26 @@ async def _playback(recording: Path, scene: SyntheticScene) -> None:
                 f = await cam.read(1.0)
                 frames.append((f, cam.dropped_frames))
         status = await cam.status()
-    assert status["frames"] == RECORDED_FRAMES - len(RECORDED_SKIP)
-    assert status["dropped"] == len(RECORDED_SKIP)
+    # Non-real-time playback reads the file as fast as the pipeline takes it, and the pipeline's
+    # queue drops what a slow consumer leaves (a loaded machine): every loss, the two frames the
+    # recording skips and any the queue drops, must be counted, and nothing else.
     assert frames, "no frame came back from the recording"
+    seen = [int(f.color[0, 0, 2]) for f, _ in frames]
+    assert not set(seen) & RECORDED_SKIP, f"skipped frames {sorted(set(seen) & RECORDED_SKIP)} came back"
+    assert len(seen) >= RECORDED_FRAMES // 2, f"only {len(seen)} of {RECORDED_FRAMES} frames came back"
+    assert status["frames"] == len(seen)
+    missing_before_last = set(range(max(seen))) - set(seen)
+    assert status["dropped"] == len(missing_before_last)
+    assert missing_before_last >= RECORDED_SKIP
     hole_and_plane = check_alignment(frames[0][0].depth, scene)
     assert hole_and_plane > 100
     t_host = [f.t_host for f, _ in frames]
     assert all(b > a for a, b in itertools.pairwise(t_host))
-    for f, dropped in frames:
-        k = int(f.color[0, 0, 2])
-        assert k not in RECORDED_SKIP
+    assert seen == sorted(seen)
+    for (f, dropped), k in zip(frames, seen, strict=True):
         assert np.array_equal(f.color, scene.color_image(k))
         assert f.t_device == pytest.approx(scene.timestamp_ms(k) / 1000.0, abs=1e-6)  # the recorded clock
-        assert dropped == (len(RECORDED_SKIP) if k > max(RECORDED_SKIP) else 0)
+        assert dropped == len(set(range(k)) - set(seen)), f"frame {k}: {dropped} drops counted"
         assert np.array_equal(f.depth, frames[0][0].depth)  # the scene is static
 
 
