@@ -66,7 +66,7 @@ def main() -> int:
         t = time.perf_counter()
         eng.process(RGBDFrame(i, 0.0, 0.0, c, d, "bench"), g, 0.0)
         lat[i] = time.perf_counter() - t
-        if (i + 1) % 2000 == 0:
+        if (i + 1) % max(1, args.frames // 5) == 0:
             print(f"  {i + 1}/{args.frames} frames, RSS {rss_mib():.1f} MiB", flush=True)
     rss1 = rss_mib()
     p50, p99 = np.percentile(lat, [50, 99]) * 1000

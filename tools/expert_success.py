@@ -1,7 +1,9 @@
 """Expert success rate: N seeded episodes of a task's scripted expert, in lockstep, summarised.
 
-    MUJOCO_GL=egl .venv/bin/python tools/expert_success.py --task grasping --episodes 50
-    ... --task grasping --variants seen --episodes 20            (a variant selection)
+    MUJOCO_GL=egl .venv/bin/python tools/expert_success.py --task grasping --variants seen unseen --episodes 50
+    ... --task grasping --variants seen --episodes 20            (a variant selection; none: the
+                                                                  task's default set, for grasping
+                                                                  the configured 4 cm box)
     ... --task grasping --disturbance knock --episodes 20        (a disturbance)
     ... --task grasping --per-variant 3                          (3 episodes of every variant)
 

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from hw.config import SimArmConfig
 from hw.interfaces import ServoCommand
 from hw.sim.world import SimWorld
 from hw.types import GripperCommand, Waypoint
@@ -54,7 +55,9 @@ class Rig:
         self.ev.start()
         self.scene = ev.scene
         self.p = ev.p
-        self.tcp = np.array(self.cfg.hal.arm.home_pose, dtype=np.float64)
+        arm = self.cfg.hal.arm
+        assert isinstance(arm, SimArmConfig)
+        self.tcp = np.array(arm.home_pose, dtype=np.float64)
 
     def close(self) -> None:
         self.world.close()

@@ -66,7 +66,7 @@ def test_heavy_slippery_box_needs_a_firmer_grip_and_gets_one(tmp_path: Path) -> 
     assert res.success, res.reason
     assert res.metrics["fall_off"] == 0.0
     # the gentle first target slipped (seen on the test lift): the target was raised
-    assert spy.inner._e_target > spy.inner.p.grip_energy
+    assert spy.inner.energy_target > spy.inner.p.grip_energy
     assert spy.lift_widths and spy.lift_widths[0] > 0.04
 
 
@@ -75,14 +75,14 @@ def test_tofu_is_carried_without_crushing(tmp_path: Path) -> None:
     assert res.success, res.reason
     assert res.metrics["damage"] == 0.0 and res.metrics["fall_off"] == 0.0
     assert res.metrics["fragile_peak"] < 6.0
-    assert spy.inner._e_target > spy.inner.p.grip_energy  # it slipped first, then held
+    assert spy.inner.energy_target > spy.inner.p.grip_energy  # it slipped first, then held
 
 
 def test_card_is_carried_uncreased_at_the_gentle_target(tmp_path: Path) -> None:
     res, spy = episode(tmp_path, "card", seed=0)
     assert res.success, res.reason
     assert res.metrics["damage"] == 0.0
-    assert spy.inner._e_target == spy.inner.p.grip_energy  # never had a reason to squeeze harder
+    assert spy.inner.energy_target == spy.inner.p.grip_energy  # never had a reason to squeeze harder
 
 
 def test_thinnest_unseen_object_closes_far_beyond_the_training_widths(tmp_path: Path) -> None:

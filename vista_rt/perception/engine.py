@@ -82,7 +82,7 @@ class VisionPerception:
         shape: FingerShape | None = None,
         gates: TrackerGates | None = None,
         rest_bias: RestBias | None = None,
-        threads: int = 2,
+        threads: int | None = None,
         n_bins: int = 24,
     ) -> None:
         if n_points < 2:
@@ -104,7 +104,9 @@ class VisionPerception:
         self.tracker = EdgeTracker(gates)
         self.spline = EdgeSpline()
         self.rest_bias = rest_bias
-        self.threads = threads
+        if threads is not None:
+            # process-wide and costly to change: set once here, never per frame
+            torch.set_num_threads(int(threads))
         self.n_bins = n_bins
         self._gate = EnergyGate(energy)
         self._seq = 0
@@ -138,13 +140,8 @@ class VisionPerception:
         x = np.empty((1, 4, h, w), dtype=np.float32)
         x[0, :3] = rgb.transpose(2, 0, 1) * np.float32(1.0 / 255.0)
         x[0, 3] = np.clip(d, 0.0, DEPTH_RANGE_M) * np.float32(1.0 / DEPTH_RANGE_M)
-        prev = torch.get_num_threads()
-        torch.set_num_threads(self.threads)
-        try:
-            with torch.inference_mode():
-                labels = self.model(torch.from_numpy(x))[0].argmax(0).numpy().astype(np.uint8)
-        finally:
-            torch.set_num_threads(prev)
+        with torch.inference_mode():
+            labels = self.model(torch.from_numpy(x))[0].argmax(0).numpy().astype(np.uint8)
         return labels, d
 
     def _scaled_K(self, full_hw: tuple[int, int]) -> FloatArray:

@@ -135,7 +135,7 @@ class CalligraphyParams:
     entry_fraction: float = 0.7
     entry_ramp_s: float = 0.3
     ki: float = 2.2  # m of height per m of z-deformation error, per tick
-    kp: float = 3.0  # m of height per m of z-deformation error change, per tick
+    kp: float = 2.5  # m of height per m of z-deformation error change, per tick
     max_step: float = 0.002  # m height change per tick
     settle_ticks: int = 3
     press_timeout_s: float = 1.2

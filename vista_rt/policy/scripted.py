@@ -2,9 +2,10 @@
 test the grip, lift, transport, place, release, retreat; re-grasp when the object is lost.
 
 It uses only what the robot observes at run time: the global camera's depth (to find the
-object on the table and to see whether it left the table), the measured TCP pose and gripper
-opening, and the deformation energy ``E`` and contact confidence ``c_t`` from perception. It
-never reads the object's true size, pose, mass or identity.
+object on the table and to see whether it rose with the gripper), the measured TCP pose,
+TCP contact force and gripper opening, and the deformation energy ``E`` and contact
+confidence ``c_t`` from perception. It never reads the object's true size, pose, mass or
+identity, and it treats every object alike: gentle first, firmer only after a slip.
 
 Gripper actions are relative increments onto the measured opening. The controller keeps the
 absolute goal its last increment set (``measured + increment``) and regulates that goal with
@@ -13,21 +14,27 @@ compliance makes the energy follow the goal within a tick. Different objects the
 different openings for the same energy (the point of the relative action space).
 
 Phases:
-  LOCATE    -> object top and centre (and its extent) in the global point cloud
+  LOCATE    -> object top, centre and extent in the global point cloud
   APPROACH  -> above it, the gripper pre-shaped to the seen extent + a margin
   DESCEND   -> fingertips ``grasp_depth`` below the object top
   CLOSE     -> close by ``close_increment`` per tick until the energy shows the first touch
-  SQUEEZE   -> regulate the goal until the energy reaches the target (gentle for every object)
-  TEST_LIFT -> lift ``test_lift`` slowly; if the object is still on the table (global depth:
-               its base band did not empty) it slipped: open, go back down, raise the energy
-               target by ``slip_gain`` and close again. Nothing depends on what the object is.
-  LIFT      -> up to ``lift_height`` above the grasp height; the energy is held in its band
-  TRANSPORT -> to the place target (``place_offset`` from where the object was found)
-  LOWER     -> back down to the grasp height (+ ``place_clearance``)
+  SQUEEZE   -> regulate the goal until the energy settles at the target (``grip_energy``
+               first: gentle enough for the tofu and the card)
+  TEST_LIFT -> lift ``test_lift`` with the goal frozen; a slip shows as a falling energy, or
+               as a base (global depth) that did not rise with the gripper
+  REOPEN    -> after a slip: let go, back down, raise the target by ``slip_gain``, CLOSE again
+  LIFT      -> up to ``lift_height`` above the grasp height; while carrying, the energy is left
+               alone inside its band, an energy falling below the settled value is a slip in
+               the air (the target is raised), one far above it is eased
+  TRANSPORT -> to the place target (``place_offset`` from where the object was first found)
+  LOWER     -> down to the grasp height (+ ``place_clearance``), the last ``final_approach``
+               slowly; stops at touchdown (the object's weight leaves the fingers: the TCP's
+               vertical contact force rises)
   RELEASE   -> open by increments until contact is gone
   RETREAT   -> up by ``retreat_height``; done
-  RECOVER   -> (contact lost while holding, c_t < ``lost_threshold``: a drop or a knock) open,
+  RECOVER   -> (contact lost while carrying, c_t < ``lost_threshold``: a drop or a knock) open,
                rise to a safe height, LOCATE again and re-grasp (at most ``max_attempts``)
+  HOLD      -> (``transport=False``, the foundation's grasp-and-lift) hold for ``hold_s``
 """
 
 from __future__ import annotations
@@ -220,6 +227,11 @@ class ScriptedGrasp:
         self._locate_tries = 0
         self.failure = ""
         self.regrasps = 0
+
+    @property
+    def energy_target(self) -> float:
+        """The energy (m) the controller squeezes to now: ``grip_energy`` until a slip raised it."""
+        return self._e_target
 
     # ------------------------------------------------------------------ perception helpers
     def _search_box(self, obs: Observation) -> tuple[FloatArray, FloatArray]:

@@ -27,6 +27,19 @@ Metrics (per episode; see :data:`METRICS` for the results table):
   height), except when the knock disturbance pushed it out.
 * ``damage``: the tofu was crushed or the card creased.
 * ``regrasps``: grasps (held and lifted 1 cm) after the first one; ``knocks``: knocks applied.
+* also ``lift_m`` (highest lift), ``place_error_m``, ``tilt_deg``, ``grip_peak_n`` (peak grip
+  force per finger, 20 Hz), ``final_width_m``, and for the tofu / card ``fragile_peak`` (peak
+  filtered grip force in N / peak bend in degrees).
+
+Failure reasons, first match wins: ``tofu crushed (grip force 9.1 N > 6 N)``, ``card creased
+(bent 5.1 deg > 4.5 deg)``, ``dropped during lift|during transport|while placing``, ``closed to
+4.0 cm and lifted empty``, ``never lifted the object (<why the episode ended>)``, ``not
+released: the object is still in the fingers``, ``placed 3.1 cm from the target (tolerance
+2.5 cm)``, ``object tipped over at the target (tilt 40 deg)``. ``info`` names the variant, its
+group (``seen`` / ``unseen`` / ``default``) and the disturbance.
+
+Time limit (unless ``task.time_limit_s`` is set): 14 s, 20 s with the knock; a clean pick and
+place takes ~7.5 s.
 
 Everything here reads simulator ground truth: it is evaluation, never an input of the policy.
 """
@@ -411,8 +424,7 @@ class GraspEvaluator:
         self.drop_phase = ""
         self.lift_max = 0.0
         self.grip_peak = 0.0
-        self.tcp_z_min = math.inf
-        self.tcp_z_max_after = -math.inf
+        self.tcp_z_min = math.inf  # the TCP's lowest point (the grasp) and the opening there
         self.width_low = math.nan
         self._lost_ticks = 0
         self._lost_lift = 0.0
@@ -556,7 +568,7 @@ class GraspEvaluator:
         elif self.fall_off and not placed:
             why = f"dropped {self.drop_phase}"
         elif not self.lifted:
-            if self.tcp_z_max_after_low() > 0.02:
+            if self._tcp_rise() > 0.02:
                 why = f"closed to {self.width_low * 100:.1f} cm and lifted empty"
             else:
                 why = f"never lifted the object ({reason})" if reason else "never lifted the object"
@@ -570,7 +582,7 @@ class GraspEvaluator:
             why = f"object not resting on the table at the end ({reason})"
         return EpisodeOutcome(success, why, metrics, info)
 
-    def tcp_z_max_after_low(self) -> float:
+    def _tcp_rise(self) -> float:
         """How far the TCP rose above its lowest point (m)."""
         w = self.world
         with w.lock:

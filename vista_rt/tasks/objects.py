@@ -3,23 +3,29 @@
 Variants (``task.variants``): boxes and cylinders 1, 1.5, 2, 3, 4, 5 and 6 cm across the grasp,
 each with its own mass and friction, a fragile ``tofu`` block and a playing ``card``.
 
-* Boxes are square in plan (``width`` x ``width``); cylinders stand on their base. Mass grows
-  with size and the friction falls with it, so the big ones are heavy and slippery: at the
-  expert's gentle first grip (~2 N per finger) ``box-6cm`` / ``cylinder-6cm`` and the tofu may
-  slip, which the expert has to notice and answer with a firmer grip.
+* Boxes are square in plan (``width`` x ``width``), cylinders stand on their base; 5 cm tall
+  below 2 cm, 6 cm tall from 2 cm on. Mass grows with size and friction falls with it
+  (``_solid``): ``box-6cm`` weighs 0.2 kg at friction 0.45, so at the expert's gentle first
+  grip (~3 N per finger) the big ones and the tofu sometimes slip, and the expert has to
+  notice and grip harder. ``box-4cm`` is the foundation's default object (0.05 kg, 0.9).
 * ``tofu``: 5 x 5 x 4 cm, 0.12 kg, wet (friction 0.3). A touch sensor over its side faces
-  measures the normal force of the finger contacts (MuJoCo computes it from the contact
-  forces, as ``mj_contactForce`` does); the grip force is half the sum (one finger's share),
-  low-pass filtered over ``TOFU_FILTER_S`` so that a single-step spike does not count. Above
-  the break force (6 N by default) the block is crushed: damage, latched, and it turns brown.
-  Below ~2 N it slides out of the fingers.
+  measures the normal force of the finger contacts (MuJoCo sums it from the contact forces,
+  as ``mj_contactForce`` does); the grip force is half the sum (one finger's share), low-pass
+  filtered over ``TOFU_FILTER_S`` so that a one-step spike does not count. Above the break
+  force (6 N by default) the block is crushed: damage, latched, and it turns brown. Held too
+  gently it slides out of the fingers.
 * ``card``: a 63 x 88 mm playing card, 0.5 mm thick, standing in a slot holder with its face
-  toward the global camera. The fingers pinch it by its two vertical edges, so the squeeze
-  loads the card in its own plane. It is three strips (21 mm each) joined by two stiff hinges
-  about the vertical; a small built-in bow (``CARD_BOW_RAD``) makes it bend out of plane
-  progressively under the squeeze and buckle at ~6 N. When a hinge bends more than the crease
-  angle (6 degrees by default) beyond its rest shape the card is creased: damage, latched, and
+  toward the global camera; it goes into a second holder at the place target. The fingers
+  pinch it by its two vertical edges, so the squeeze loads the card in its own plane. It is
+  three strips (21 mm each) joined by two stiff hinges about the vertical; a small built-in bow
+  (``CARD_BOW_RAD``) makes it bend out of plane under the squeeze: ~1 deg beyond its rest
+  shape at 2.4 N, ~4 deg at 4.3 N, ~6 deg at 14 N. When a hinge bends more than the crease
+  angle (4.5 deg by default, i.e. a squeeze of ~5 N) the card is creased: damage, latched, and
   the crease stays (the hinge's rest angle moves to the bent one).
+
+Objects have contact priority over the fingers and the table, so their friction (not the
+finger pads') applies, and a contact impedance (``CONTACT_SOLIMP``) that lets a held object
+creep less under MuJoCo's soft friction.
 
 Every variant's body is built once per run (only those the run may draw) and parked below the
 floor, weightless, while another variant is on the table. The body and geom of variant ``v``
@@ -48,7 +54,7 @@ CARD_THICKNESS = 0.0005
 CARD_WIDTH = 0.063  # across the grasp (x)
 CARD_HEIGHT = 0.088
 CARD_MASS = 0.0018
-CARD_HINGE_STIFFNESS = 0.12  # N·m/rad per hinge: buckling load ~ stiffness / strip width ~ 5.7 N
+CARD_HINGE_STIFFNESS = 0.12  # N·m/rad per hinge (ideal buckling load stiffness / strip width ~ 5.7 N)
 CARD_BOW_RAD = 0.03  # built-in bow at each hinge (the imperfection that decides the buckling side)
 HOLDER_LENGTH = 0.10  # m along x
 HOLDER_WALL = 0.006  # m thick (y)
@@ -58,8 +64,9 @@ PARK_Z = -1.6  # m: parked bodies float here, below the floor, out of every came
 PARK_SPACING = 0.25  # m between parked bodies
 MARKER_RADIUS = 0.025  # m, the place-target decal (visual only)
 # Contact impedance of the objects (they have contact priority over the fingers and the table):
-# closer to 1 than the cell's default, so that MuJoCo's soft friction creeps ~5x less under a
-# sustained load (a held box slides ~0.25 mm/s instead of ~1.4 mm/s).
+# closer to 1 than the cell's default (0.95 0.99), so that MuJoCo's soft friction creeps less
+# under a sustained load (a held 0.2 kg box at 1.4x the grip it needs: ~1.4 mm/s at the
+# default, ~0.5 mm/s here); stiffer still (0.99 0.999) made the 15 g objects unstable.
 CONTACT_SOLIMP = "0.98 0.995 0.001"
 
 
@@ -88,15 +95,10 @@ class ObjectSpec:
     def body(self) -> str:
         return "object" if self.name == "default" else f"object_{self.name}"
 
-    @property
-    def upright_axis_local(self) -> int:
-        """Index of the body axis that points up when the object stands as placed (z)."""
-        return 2
-
 
 def _solid(shape: Literal["box", "cylinder"], width_cm: float) -> ObjectSpec:
     w = width_cm / 100.0
-    # heavier and more slippery with size: box-6cm weighs 0.2 kg at friction 0.45
+    # heavier and more slippery with size (box-4cm is the foundation's default object)
     mass = {1.0: 0.015, 1.5: 0.022, 2.0: 0.035, 3.0: 0.06, 4.0: 0.05, 5.0: 0.14, 6.0: 0.20}[width_cm]
     friction = {1.0: 0.9, 1.5: 0.9, 2.0: 0.85, 3.0: 0.8, 4.0: 0.9, 5.0: 0.6, 6.0: 0.45}[width_cm]
     height = 0.05 if width_cm < 2.0 else 0.06
