@@ -173,11 +173,39 @@ class RealSenseCameraConfig(CameraStreamMixin):
 CameraConfig = Annotated[SimCameraConfig | RealSenseCameraConfig, Field(discriminator="backend")]
 
 
+class SimTactileConfig(CameraStreamMixin):
+    """Simulated visuo-tactile pad (GelSight / DM-Tac-like) on the fingers' inner faces
+    (:mod:`hw.sim.tactile`): a camera of role "tactile" whose image is the gel, lit by the
+    indentation that the finger contacts press into it. Rows run along the finger (root to
+    tip), columns across it; ``fingers: both`` puts the left pad in the left half of the image
+    and the right pad in the right half."""
+
+    backend: Literal["sim"] = "sim"
+    width: Annotated[int, Field(ge=16, le=1024)] = 64
+    height: Annotated[int, Field(ge=16, le=1024)] = 64
+    fingers: Literal["left", "right", "both"] = "both"
+    pad_start: NonNegFloat = 0.0  # m from the finger root along the finger where the pad begins
+    pad_length: PosFloat | None = None  # m of finger the pad covers; None: from pad_start to the tip
+    stiffness: PosFloat = 2500.0  # N/m: a point load of F newtons indents the gel by F / stiffness
+    footprint_sigma: PosFloat = 0.002  # m, Gaussian spread of a contact in the gel
+    max_indentation: PosFloat = 0.002  # m, the gel saturates smoothly toward this depth
+    read_noise: bool = True  # +-1 LSB colour noise like the sim RGB cameras (seeded; frozen-stream checks need it)
+    noise_std: NonNegFloat = 0.0  # extra Gaussian colour noise (8-bit levels, seeded)
+    drop_probability: Probability = 0.0
+
+    @model_validator(mode="after")
+    def _even_split(self) -> SimTactileConfig:
+        if self.fingers == "both" and self.width % 2:
+            raise ValueError(f"fingers 'both' splits the image in two halves: width must be even, got {self.width}")
+        return self
+
+
 class CamerasConfig(StrictModel):
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
     global_: CameraConfig = Field(default_factory=SimCameraConfig, alias="global")
     wrist: CameraConfig | None = Field(default_factory=lambda: SimCameraConfig(width=424, height=240))
+    tactile: SimTactileConfig | None = None  # None: no tactile pad (the tdf-dm baseline needs one)
 
 
 # --------------------------------------------------------------------------- simulator
@@ -226,6 +254,8 @@ class HalConfig(StrictModel):
         }
         if self.cameras.wrist is not None:
             out["cameras.wrist"] = self.cameras.wrist.backend
+        if self.cameras.tactile is not None:
+            out["cameras.tactile"] = self.cameras.tactile.backend
         return out
 
     @property

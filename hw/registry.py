@@ -26,6 +26,7 @@ BACKENDS: dict[str, dict[str, str]] = {
         "robotiq": "hw.grippers.robotiq:RobotiqGripper",
     },
     "camera": {"sim": "hw.sim.camera:SimCamera", "realsense": "hw.realsense.camera:RealSenseCamera"},
+    "tactile": {"sim": "hw.sim.tactile:TactileCamera"},  # a Camera of role "tactile"
 }
 
 # import name -> pip requirement, for the message when a backend's SDK is missing
@@ -85,7 +86,7 @@ def load_backend(kind: str, backend: str) -> type[Any]:
     return cls  # type: ignore[no-any-return]
 
 
-_KINDS: dict[str, type[Any]] = {"arm": Arm, "gripper": Gripper, "camera": Camera}
+_KINDS: dict[str, type[Any]] = {"arm": Arm, "gripper": Gripper, "camera": Camera, "tactile": Camera}
 
 
 def _build(kind: str, name: str, cfg: Any, ctx: BuildContext) -> Any:
@@ -105,4 +106,6 @@ def build_hal(ctx: BuildContext) -> Hal:
     cameras: dict[str, Camera] = {"global": _build("camera", "global", cfg.cameras.global_, ctx)}
     if cfg.cameras.wrist is not None:
         cameras["wrist"] = _build("camera", "wrist", cfg.cameras.wrist, ctx)
+    if cfg.cameras.tactile is not None:
+        cameras["tactile"] = _build("tactile", "tactile", cfg.cameras.tactile, ctx)
     return Hal(arm=arm, gripper=gripper, cameras=cameras, extras=dict(ctx.shared))

@@ -22,6 +22,9 @@ kept episode, concatenated; ``meta/episode_ends`` holds each episode's exclusive
     data/timestamp          float64 (T,)       runtime clock (s) of the command tick
     data/img_global         uint8 (T, H, W, 3) RGB (optional: --no-images leaves both image keys out)
     data/img_wrist          uint8 (T, Hw, Ww, 3)
+    data/tactile            uint8 (T, Ht, Wt, 3) visuo-tactile pad image (hw.sim.tactile), only when the
+                                               recording has a tactile stream (hal.cameras.tactile set);
+                                               kept with --no-images too (the tdf-dm policy reads it)
     meta/episode_ends       int64 (E,)
 
 Row ``t`` pairs the observation the policy had at command tick ``t`` (the newest arm, gripper,
@@ -83,6 +86,7 @@ ACTION_ABS_GRIPPER = ACTION_COLUMNS.index("gripper_width")
 ACTION_REL_GRIPPER = ACTION_COLUMNS.index("gripper_increment")
 CLOUD_COLUMNS = ("x", "y", "z", "r", "g", "b")
 REQUIRED_KEYS = ("point_cloud", "state", "action", "vdf", "c_t")
+TACTILE_ROLE = "tactile"  # camera role of the visuo-tactile pad; its images become data/tactile
 EXIT_OK = 0
 EXIT_TASK_FAILED = 1
 EXIT_USAGE = 2
@@ -350,6 +354,7 @@ def episode_arrays(
     for role in cams:
         if role not in geometry:
             raise RecordingError(f"no camera geometry for {role!r} (have {sorted(geometry)})")
+    tactile = ep.streams.get(f"camera/{TACTILE_ROLE}")  # images only: no geometry needed
     rows_t = action.t
     idx = {
         "arm": _align(arm.t, rows_t),
@@ -357,6 +362,8 @@ def episode_arrays(
         "perception": _align(per.t, rows_t),
         **{role: _align(s.t, rows_t) for role, s in cams.items()},
     }
+    if tactile is not None:
+        idx[TACTILE_ROLE] = _align(tactile.t, rows_t)
     ok = np.all(np.stack([i >= 0 for i in idx.values()]), axis=0)
     if not np.any(ok):
         raise RecordingError(f"episode {ep.index}: no command tick has a complete observation")
@@ -398,6 +405,8 @@ def episode_arrays(
     if opts.images:
         out["img_global"] = colors["global"][ix["global"]]
         out["img_wrist"] = colors["wrist"][ix["wrist"]]
+    if tactile is not None:
+        out["tactile"] = tactile["color"][ix[TACTILE_ROLE]]
     for role, st in stats.items():
         if st.empty:
             log.warning("record.empty_cloud", role=role, episode=ep.index, empty=st.empty, frames=st.frames)
@@ -441,6 +450,11 @@ def array_attrs(opts: ConvertOptions) -> dict[str, dict[str, Any]]:
         "timestamp": {"units": "s (runtime clock)"},
         "img_global": {"columns": ["r", "g", "b"], "dtype": "uint8"},
         "img_wrist": {"columns": ["r", "g", "b"], "dtype": "uint8"},
+        "tactile": {
+            "columns": ["r", "g", "b"],
+            "dtype": "uint8",
+            "source": "tactile pad (hw.sim.tactile): rows along the finger root to tip; both fingers side by side",
+        },
     }
 
 
@@ -524,7 +538,7 @@ def _record_config(cfg: Config, raw: Path, seed: int, episodes: int) -> Config:
             "policy.name": "expert",
             "recorder.enabled": True,
             "recorder.out_dir": str(raw),
-            "recorder.cameras": ["global", "wrist"],
+            "recorder.cameras": ["global", "wrist", TACTILE_ROLE],  # a role not configured is not recorded
             "recorder.image_every": 1,
         },
     )

@@ -23,10 +23,12 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
+import numpy.typing as npt
 import structlog
 
 from hw.config import HalConfig, SimArmConfig, SimCameraConfig, SimGripperConfig
@@ -42,6 +44,10 @@ if TYPE_CHECKING:
 log = structlog.get_logger(__name__)
 
 StepHook = Callable[["SimWorld"], None]
+Int8Array = np.ndarray[Any, np.dtype[np.int8]]
+IntArray32 = npt.NDArray[np.int32]
+# force on the gripper, contact point, group; with detail: own geom, other geom, normal force
+_ContactRows = tuple[FloatArray, FloatArray, Int8Array, IntArray32 | None, IntArray32 | None, FloatArray | None]
 
 # geom groups used to classify contacts
 _NOT_GRIPPER, _LEFT, _RIGHT, _GRIPPER_OTHER = 0, 1, 2, 3
@@ -67,6 +73,28 @@ def _mat_to_quat(mat: FloatArray) -> FloatArray:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(mat, dtype=np.float64).reshape(9))
     return q
+
+
+@dataclass(frozen=True, slots=True)
+class GripperContacts:
+    """Contacts between the gripper and everything else at one instant, one row each."""
+
+    geom: IntArray32  # (n,) the gripper geom (e.g. ``left_edge_3``)
+    other_geom: IntArray32  # (n,) the geom it touches
+    group: Int8Array  # (n,) 1 left finger, 2 right finger, 3 another gripper part
+    pos: FloatArray  # (n, 3) contact point, world (= base) frame
+    force: FloatArray  # (n, 3) N, force ON the gripper, world frame
+    normal_force: FloatArray  # (n,) N, >= 0, the normal component
+
+    @staticmethod
+    def empty() -> GripperContacts:
+        i32 = np.zeros(0, dtype=np.int32)
+        return GripperContacts(
+            i32, i32.copy(), np.zeros(0, dtype=np.int8), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+        )
+
+    def __len__(self) -> int:
+        return int(self.geom.shape[0])
 
 
 class SimWorld:
@@ -411,12 +439,19 @@ class SimWorld:
     def _contact_rows(self) -> tuple[FloatArray, FloatArray, np.ndarray[Any, np.dtype[np.int8]]] | None:
         """Forces ON the gripper (world frame), contact points and the gripper group of each
         contact between a gripper geom and a non-gripper geom."""
+        rows = self._contact_select(detail=False)
+        return None if rows is None else rows[:3]
+
+    def _contact_select(self, detail: bool) -> _ContactRows | None:
+        """:meth:`_contact_rows`, plus with ``detail`` the gripper geom, the other geom and the
+        normal force of each row (the per-step force sum does without them)."""
         d = self.data
         n = int(d.ncon)
         if n == 0:
             return None
         con = d.contact
-        grp = self.geom_group[np.asarray(con.geom).reshape(n, 2)]
+        geoms = np.asarray(con.geom).reshape(n, 2)
+        grp = self.geom_group[geoms]
         g1, g2 = grp[:, 0] > 0, grp[:, 1] > 0
         sel = g1 != g2
         if not sel.any():
@@ -439,8 +474,29 @@ class SimWorld:
         sign = np.where(g2[sel], 1.0, -1.0)
         f_on_gripper = f_world * sign[:, None]
         pos = np.asarray(con.pos).reshape(n, 3)[sel]
-        group = np.where(g2[sel], grp[sel, 1], grp[sel, 0])
-        return f_on_gripper, pos, group
+        on2 = g2[sel]
+        group = np.where(on2, grp[sel, 1], grp[sel, 0])
+        if not detail:
+            return f_on_gripper, pos, group, None, None, None
+        gs = geoms[sel]
+        own = np.where(on2, gs[:, 1], gs[:, 0]).astype(np.int32)
+        other = np.where(on2, gs[:, 0], gs[:, 1]).astype(np.int32)
+        return f_on_gripper, pos, group, own, other, np.maximum(f_local[:, 0], 0.0)
+
+    def gripper_contacts(self) -> GripperContacts:
+        """Every contact between a gripper geom and a non-gripper geom now (world frame): the
+        rows the contact forces are summed from, with their geoms and normal forces. Sensors
+        built on the finger contacts (:mod:`hw.sim.tactile`) read this."""
+        with self.lock:
+            rows = self._contact_select(detail=True)
+        if rows is None:
+            return GripperContacts.empty()
+        f, pos, group, own, other, normal = rows
+        if own is None or other is None or normal is None:
+            return GripperContacts.empty()
+        return GripperContacts(
+            geom=own, other_geom=other, group=group.astype(np.int8), pos=pos, force=f, normal_force=normal
+        )
 
     def _contact_total(self) -> FloatArray:
         rows = self._contact_rows()
