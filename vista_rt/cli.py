@@ -248,6 +248,9 @@ def build_parser(console: Console | None = None) -> _Parser:
 
     evaluation.add_eval_parser(sub, parents=[common], console=console).set_defaults(handler=cmd_eval)
     record.add_record_parser(sub, parents=[common], console=console).set_defaults(handler=cmd_record)
+    from vista_rt.learning import train_cli
+
+    train_cli.add_train_parser(sub, parents=[common], console=console).set_defaults(handler=cmd_train)
     return parser
 
 
@@ -344,6 +347,12 @@ def cmd_record(args: argparse.Namespace, console: Console) -> int:
     from vista_rt import record
 
     return record.cmd_record(args, _load(args, record.record_config_updates(args)), console)
+
+
+def cmd_train(args: argparse.Namespace, console: Console) -> int:
+    from vista_rt.learning import train_cli
+
+    return train_cli.cmd_train(args, _load(args, train_cli.train_config_updates(args)), console)
 
 
 def cmd_config_show(args: argparse.Namespace, console: Console) -> int:
