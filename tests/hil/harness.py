@@ -18,7 +18,8 @@ from vista_rt.safety.watchdog import Level, SafetyEvent
 
 
 def make_config(tmp_path: Path, **overrides: Any) -> Config:
-    data: dict[str, Any] = {"recorder": {"out_dir": str(tmp_path / "runs")}}
+    # the task's expert, whatever checkpoints ship: these tests are about the runtime
+    data: dict[str, Any] = {"recorder": {"out_dir": str(tmp_path / "runs")}, "policy": {"name": "expert"}}
     for key, value in overrides.items():
         node = data
         parts = key.split("__")

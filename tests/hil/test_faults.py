@@ -132,6 +132,7 @@ def test_stage_exceeds_its_budget(tmp_path: Path) -> None:
         runtime__budgets__camera=0.045,
         runtime__budgets__perception=0.045,
         runtime__budgets__command=0.045,
+        policy__replan_lead=8,  # a fresh chunk every tick, so every tick's inference overruns
     )
     slow = cfg.runtime.budgets.policy * 1.6
     r = run(cfg, lambda inner: FaultyPolicy(inner, AT, "slow", sleep_s=slow))

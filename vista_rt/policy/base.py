@@ -54,6 +54,10 @@ class ActionChunk:
     gripper_force: float | None = None  # N
     done: bool = False  # the policy considers the episode finished
     label: str = ""  # phase name, for logs and recordings
+    # (k,) absolute gripper width targets (m), for policies trained on absolute gripper actions:
+    # when set, the command task sends these widths (through the guard) instead of superposing
+    # ``gripper_deltas`` onto the measured opening (keep the deltas at zero then)
+    gripper_targets: FloatArray | None = None
 
     def __post_init__(self) -> None:
         self.arm_poses = np.asarray(self.arm_poses, dtype=np.float64).reshape(-1, 6)
@@ -63,6 +67,13 @@ class ActionChunk:
                 f"action chunk has {self.arm_poses.shape[0]} arm poses "
                 f"but {self.gripper_deltas.shape[0]} gripper deltas"
             )
+        if self.gripper_targets is not None:
+            self.gripper_targets = np.asarray(self.gripper_targets, dtype=np.float64).reshape(-1)
+            if self.gripper_targets.shape[0] != self.arm_poses.shape[0]:
+                raise ValueError(
+                    f"action chunk has {self.arm_poses.shape[0]} arm poses "
+                    f"but {self.gripper_targets.shape[0]} gripper targets"
+                )
         if not self.dt > 0:
             raise ValueError(f"action chunk dt must be > 0, got {self.dt}")
 
@@ -72,6 +83,22 @@ class ActionChunk:
     def times(self) -> FloatArray:
         out: FloatArray = self.t0 + self.dt * np.arange(len(self), dtype=np.float64)
         return out
+
+    def drop_before(self, k: int) -> ActionChunk:
+        """The same chunk without its first ``k`` actions (``t0`` moves on by ``k * dt``)."""
+        if not 0 <= k <= len(self):
+            raise ValueError(f"cannot drop {k} actions of a chunk of {len(self)}")
+        return ActionChunk(
+            t0=self.t0 + k * self.dt,
+            dt=self.dt,
+            arm_poses=self.arm_poses[k:],
+            gripper_deltas=self.gripper_deltas[k:],
+            gripper_speed=self.gripper_speed,
+            gripper_force=self.gripper_force,
+            done=self.done,
+            label=self.label,
+            gripper_targets=None if self.gripper_targets is None else self.gripper_targets[k:],
+        )
 
     def index_at(self, t: float) -> int | None:
         """The action due at ``t`` (the last one whose time is <= t + dt/2), None if past the end."""

@@ -22,6 +22,7 @@ import asyncio
 import time
 import zlib
 from collections.abc import Awaitable, Callable, Coroutine
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeVar
 
@@ -47,6 +48,8 @@ log = structlog.get_logger(__name__)
 T = TypeVar("T")
 
 LOCKSTEP_WALL_TIMEOUT_S = 2.0
+# wall-clock bound on one lockstep inference (virtual time holds meanwhile; only a hang reaches it)
+LOCKSTEP_INFERENCE_TIMEOUT_S = 30.0
 GRIPPER_DEADBAND = 1e-4  # m: smaller increments send no command (the device keeps its goal)
 _STATUS_CODE = {s: i for i, s in enumerate(TrackerStatus)}
 
@@ -97,6 +100,19 @@ class EpisodeResult:
     ticks: int
     late_actions: int
     info: dict[str, str] = field(default_factory=dict)
+    starved_ticks: int = 0  # command ticks where the policy's chunk had no action left for the arm
+    inferences: int = 0  # calls of a non-inline policy
+
+
+def gripper_request(chunk: ActionChunk, idx: int, measured_width: float) -> tuple[float, float]:
+    """The width to ask the guard for at action ``idx`` and the increment it means: a relative
+    action is superposed onto the measured opening, an absolute one (``gripper_targets``) is
+    used as it is. Both then pass the guard's clamps (range, increment, energy)."""
+    if chunk.gripper_targets is not None:
+        target = float(chunk.gripper_targets[idx])
+        return target, target - measured_width
+    delta = float(chunk.gripper_deltas[idx])
+    return measured_width + delta, delta
 
 
 def frame_digest(frame: RGBDFrame) -> int:
@@ -164,7 +180,15 @@ class Episode:
         self._chunk_done = False
         self._recorded: dict[str, int] = {}
         self._image_counter: dict[str, int] = {}
-        self.late_actions = 0
+        self.late_actions = 0  # actions of arriving chunks whose time had passed (dropped)
+        self.starved_ticks = 0  # command ticks where the policy's chunk had no action left for the arm
+        self.inferences = 0  # non-inline policy calls
+        self._inference_s: list[float] = []  # recent inference durations (wall s), for the lead
+        self._inflight: asyncio.Future[ActionChunk] | None = None
+        self._inflight_wall_t0 = 0.0
+        self._pending: tuple[float, ActionChunk, float] | None = None  # lockstep: (ready_t, chunk, capture_t)
+        self._policy_error: BaseException | None = None
+        self._executor: ThreadPoolExecutor | None = None
         self._tasks: list[PeriodicTask] = []
         self._t_start = 0.0
         self._trip_t: float | None = None
@@ -426,24 +450,147 @@ class Episode:
         )
 
     async def _policy_tick(self, _: int) -> None:
+        if self._policy_error is not None:
+            err, self._policy_error = self._policy_error, None
+            raise err
         if self.watchdog.level >= Level.STOP:
             return
         obs = self.observation()
         if obs is None:
             return
         capture_t = max((v.frame.t_host for v in obs.cameras.values()), default=obs.perception[-1].t_capture)
-        t0 = time.perf_counter()
-        try:
-            if self.policy.inline:
+        if self.policy.inline:
+            t0 = time.perf_counter()
+            try:
                 chunk = self.policy.predict(obs)
-            else:
-                chunk = await asyncio.to_thread(self.policy.predict, obs)
-        except (ValueError, FloatingPointError) as exc:
+            except (ValueError, FloatingPointError) as exc:
+                self.watchdog.report_reject("policy", f"policy failed: {exc}")
+                return
+            self._policy_done(time.perf_counter() - t0)
+            self._install(chunk, capture_t)
+            return
+        await self._schedule_inference(obs, capture_t)
+
+    # ------------------------------------------------------------------ non-inline policies
+    # The next chunk is computed while the current one executes: an inference starts when none
+    # is in flight and the current chunk has at most ``replan_lead`` actions left (automatic:
+    # ceil(inference p99 / period) + 1, so that the new chunk arrives before the old one runs
+    # out). It runs in a worker thread; meanwhile the command task keeps executing the current
+    # chunk. In realtime the chunk is installed as soon as the thread returns, its actions whose
+    # time has passed dropped and counted (``late_actions``). In lockstep the policy task waits
+    # for the thread, so virtual time holds while it computes (results do not depend on the
+    # machine's speed); the chunk is then delivered ``policy.lockstep_latency_s`` of virtual
+    # time after its observation (0: at once), which models a given inference latency
+    # deterministically.
+    def replan_lead(self) -> int:
+        """Actions left in the current chunk at which the next inference starts."""
+        pc = self.cfg.policy
+        if pc.replan_lead is not None:
+            return pc.replan_lead
+        if self.clock.lockstep:
+            latency = pc.lockstep_latency_s
+        elif self._inference_s:
+            latency = float(np.percentile(np.asarray(self._inference_s), 99))
+        else:
+            latency = self.cfg.runtime.budgets.policy
+        return int(np.ceil(latency / self.period - 1e-9)) + 1
+
+    def actions_left(self, now: float) -> int:
+        """Actions of the current chunk due at ``now`` or later."""
+        chunk = self.chunk
+        if chunk is None:
+            return 0
+        i = chunk.index_at(now)
+        return 0 if i is None else len(chunk) - i
+
+    async def _schedule_inference(self, obs: Observation, capture_t: float) -> None:
+        observe = getattr(self.policy, "observe", None)
+        if callable(observe):
+            try:
+                observe(obs)  # the policy keeps its own per-tick history
+            except ValueError as exc:
+                self.watchdog.report_reject("policy", f"policy failed: {exc}")
+                return
+        now = self.clock.now()
+        self._deliver_pending(now)
+        if self._inflight is not None:
+            age = time.perf_counter() - self._inflight_wall_t0
+            # a hung or far too slow policy: once the arm has nothing left to execute, every
+            # tick the inference overruns its budget counts (the watchdog stops after a few)
+            if self.actions_left(now) == 0 and age > self.cfg.runtime.budgets.policy:
+                self._heartbeat("policy", age)
+            return
+        if self._pending is not None or self.actions_left(now) > self.replan_lead():
+            return
+        executor = self._executor
+        if executor is None:
+            raise RuntimeError("non-inline policy scheduled outside Episode.run")
+        self.inferences += 1
+        t0 = time.perf_counter()
+        fut = asyncio.get_running_loop().run_in_executor(executor, self.policy.predict, obs)
+        if self.clock.lockstep:
+            try:
+                async with asyncio.timeout(LOCKSTEP_INFERENCE_TIMEOUT_S):
+                    chunk = await asyncio.shield(fut)
+            except TimeoutError:
+                self._inflight = fut  # a hung policy: waited for (bounded) at the end of the episode
+                self._inflight_wall_t0 = t0
+                limit = LOCKSTEP_INFERENCE_TIMEOUT_S
+                self._report("policy", "timeout", f"inference did not return within {limit:.0f} s")
+                return
+            except (ValueError, FloatingPointError) as exc:
+                self.watchdog.report_reject("policy", f"policy failed: {exc}")
+                return
+            self._policy_done(time.perf_counter() - t0)
+            ready = obs.t + self.cfg.policy.lockstep_latency_s
+            self._pending = (ready, chunk, capture_t)
+            self._deliver_pending(self.clock.now())
+            return
+        self._inflight = fut
+        self._inflight_wall_t0 = t0
+        fut.add_done_callback(lambda f: self._inference_done(f, t0, capture_t))
+
+    def _inference_done(self, fut: asyncio.Future[ActionChunk], t0: float, capture_t: float) -> None:
+        if self._inflight is fut:
+            self._inflight = None
+        if fut.cancelled() or self._done.is_set():
+            return
+        exc = fut.exception()
+        if isinstance(exc, (ValueError, FloatingPointError)):
             self.watchdog.report_reject("policy", f"policy failed: {exc}")
             return
-        dur = time.perf_counter() - t0
+        if exc is not None:
+            self._policy_error = exc  # raised by the next policy tick: the episode ends with it
+            return
+        self._policy_done(time.perf_counter() - t0)
+        if self.watchdog.level < Level.STOP:
+            self._install(fut.result(), capture_t)
+
+    def _deliver_pending(self, now: float) -> None:
+        if self._pending is not None and now >= self._pending[0] - 1e-9:
+            _, chunk, capture_t = self._pending
+            self._pending = None
+            self._install(chunk, capture_t)
+
+    def _policy_done(self, dur: float) -> None:
         self.stats.stage("policy").add(dur)
         self._heartbeat("policy", dur)
+        if not self.policy.inline:
+            self._inference_s.append(dur)
+            if len(self._inference_s) > 100:
+                del self._inference_s[0]
+
+    def _install(self, chunk: ActionChunk, capture_t: float) -> None:
+        """Make ``chunk`` current; its actions whose time has passed are dropped and counted."""
+        now = self.clock.now()
+        k = chunk.index_at(now)
+        if k is None:
+            self.late_actions += len(chunk)
+            log.warning("policy.chunk_late", t0=round(chunk.t0, 4), now=round(now, 4), actions=len(chunk))
+            return
+        if k > 0:
+            self.late_actions += k
+            chunk = chunk.drop_before(k)
         self.chunk = chunk
         self.chunk_capture_t = capture_t
         if chunk.done and not self._done.is_set():
@@ -456,6 +603,7 @@ class Episode:
             return
         t0 = time.perf_counter()
         now = self.clock.now()
+        self._deliver_pending(now)
         arm_e = self.rings.arm.latest()
         grip_e = self.rings.gripper.latest()
         chunk = self.chunk
@@ -476,10 +624,11 @@ class Episode:
             # sent early by the arm's measured command latency, so that motion happens on time
             times = chunk.times() - self.arm_lead
             keep = times > now
-            self.late_actions += int(np.sum(times <= now - self.period / 2))
             waypoints = tuple(
                 Waypoint(t=float(t), pose=p) for t, p in zip(times[keep], chunk.arm_poses[keep], strict=True)
             )
+            if not waypoints:
+                self.starved_ticks += 1  # the policy left the arm without a due action
         else:
             waypoints = hold
         approved = None
@@ -506,13 +655,13 @@ class Episode:
                 t_act = float(chunk.times()[idx])
                 if t_act > self._last_gripper_action_t:
                     self._last_gripper_action_t = t_act
-                    delta = float(chunk.gripper_deltas[idx])
+                    grip = self._gripper_from_entry(grip_e)
+                    request, delta = gripper_request(chunk, idx, grip.width)
                     if abs(delta) >= GRIPPER_DEADBAND:
-                        grip = self._gripper_from_entry(grip_e)
                         per = self.rings.perception.latest()
                         energy = float(per["energy"]) if per is not None else 0.0
                         gv = self.guard.approve_gripper(
-                            grip.width + delta, grip, energy, speed=chunk.gripper_speed, force=chunk.gripper_force
+                            request, grip, energy, speed=chunk.gripper_speed, force=chunk.gripper_force
                         )
                         if gv.approved is None:
                             self.watchdog.report_reject("policy", gv.reject or "rejected")
@@ -536,6 +685,30 @@ class Episode:
         if sent_arm and np.isfinite(self.chunk_capture_t):
             self.stats.stage("capture_to_command").add(max(0.0, self.clock.now() - self.chunk_capture_t))
         self._heartbeat("command", dur)
+
+    async def _close_executor(self) -> None:
+        """Let an inference still in flight finish (the policy is reset next episode), then
+        release the worker."""
+        executor, self._executor = self._executor, None
+        if executor is None:
+            return
+        fut = self._inflight
+        if fut is not None and not fut.done():
+            try:
+                async with asyncio.timeout(max(self.device_timeout, 5.0)):
+                    await asyncio.shield(fut)
+            except Exception as exc:  # its result no longer matters; a hang is logged
+                log.warning("policy.inference_at_end", error=repr(exc))
+        self._inflight = None
+        self._pending = None
+        executor.shutdown(wait=False)
+        if self.inferences:
+            log.info(
+                "policy.schedule",
+                inferences=self.inferences,
+                late_actions=self.late_actions,
+                starved_ticks=self.starved_ticks,
+            )
 
     def _hold_waypoints(self, now: float) -> tuple[Waypoint, ...]:
         if self._last_safe_pose is None:
@@ -693,6 +866,9 @@ class Episode:
             mk("recorder", p, self._recorder_task, self.clock, None, phase=p * 0.95),
         ]
         self._tasks = tasks
+        if not self.policy.inline:
+            # one worker: inferences run one at a time, in order, off the event loop
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"policy-{self.policy.name}")
         with self.clock.hold():
             running = [asyncio.create_task(t.run(), name=t.name) for t in tasks]
             await asyncio.sleep(0)
@@ -708,6 +884,7 @@ class Episode:
             for r in [*running, done_wait]:
                 r.cancel()
             await asyncio.gather(*running, done_wait, return_exceptions=True)
+            await self._close_executor()
         self._recorder_tick(-1)
         outcome = (
             self.evaluator.finish(self._chunk_done, self._end_reason)
@@ -729,4 +906,6 @@ class Episode:
             ticks=tasks[0].ticks,
             late_actions=self.late_actions,
             info=outcome.info,
+            starved_ticks=self.starved_ticks,
+            inferences=self.inferences,
         )
