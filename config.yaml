@@ -65,6 +65,9 @@ hal:
       drop_probability: 0.0        # 0..1
       near: 0.02                   # m
       far: 3.0                     # m
+    tactile: null                  # simulated visuo-tactile pad on the fingers (tdf-dm baseline); null: none;
+                                   #   --set hal.cameras.tactile.backend=sim turns it on (64x64 at 20 Hz,
+                                   #   both fingers side by side; settings: hw.config.SimTactileConfig)
   sim:                             # the simulated world (used by the sim backends only)
     timestep: 0.002                # s per physics step (<= 0.01)
     table_height: 0.0              # m, table top in the base frame
@@ -139,7 +142,12 @@ perception:
 
 # ---------------------------------------------------------------------------- policy
 policy:
-  name: expert                     # expert: the task's scripted expert; or a registered policy name / checkpoint
+  name: auto                       # auto: the task's shipped VISTA checkpoint if there is one, else the expert;
+                                   # expert; scripted-grasp; or a learned variant (vista, dp3, dp3-wrist, ...)
+  checkpoint: null                 # learned variants: checkpoint (.json/.safetensors); null: the task's shipped one
+  threads: 2                       # torch threads for learned-policy inference
+  replan_lead: null                # next inference starts with this many actions left; null: ceil(p99 / period) + 1
+  lockstep_latency_s: 0.0          # s, lockstep only: virtual inference time (the clock holds while it computes)
   n_obs_steps: 2                   # observation window length (ticks)
   n_action_steps: 8                # actions executed per predicted chunk
   close_increment: 0.002           # m per tick (scripted controller)
@@ -161,7 +169,7 @@ task:
 recorder:
   enabled: true                    # record every episode (vista-rt run --no-record turns it off)
   out_dir: runs                    # recordings go to <out_dir>/<UTC time>-<task>/ (zarr v3)
-  cameras: [global, wrist]         # camera streams to record (a subset, or [])
+  cameras: [global, wrist, tactile] # camera streams to record (a subset, or []); unconfigured ones are skipped
   image_every: 1                   # record every k-th camera frame
   flush_interval_s: 0.5            # s, at most this much is lost if the process is killed (<= 1)
 
@@ -172,4 +180,3 @@ logging:
 
 seed: 0                            # base seed; episode i uses seed + i
 episodes: 1                        # episodes per `vista-rt run`
-disturbance_probability: 0.0       # 0..: chance per episode of an injected disturbance

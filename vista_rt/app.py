@@ -8,6 +8,7 @@ import os
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol, cast
 
 import structlog
@@ -87,28 +88,97 @@ def make_clock(cfg: Config) -> Clock:
 
 
 def make_perception(cfg: Config, hal: Hal) -> Perception:
+    """``perception.mode``: ``vision`` (the engine on the wrist camera), ``oracle`` (simulator
+    ground truth, sim only: for ablations and for datasets that isolate the policy), or
+    ``auto``: vision whenever the HAL has a wrist camera, else the oracle in simulation."""
     mode = cfg.perception.mode
     world = sim_world(hal)
-    if mode == "vision":
-        raise SetupError("perception.mode 'vision' needs the vision perception engine, which this build does not have")
+    has_wrist = hal.cameras.get("wrist") is not None
+    if mode == "vision" or (mode == "auto" and has_wrist):
+        if not has_wrist:
+            raise SetupError("perception.mode 'vision' needs a wrist camera (hal.cameras.wrist is not configured)")
+        from vista_rt.perception.engine import build_vision_perception
+
+        try:
+            return build_vision_perception(cfg, hal)
+        except (ValueError, OSError) as exc:
+            raise SetupError(f"vision perception: {' '.join(str(exc).split())}") from exc
     if world is None:
         raise SetupError(
-            "perception on real hardware needs the vision engine (perception.mode 'vision'), not in this build; "
-            "'oracle' reads simulator ground truth and is refused on real devices"
+            "perception on real hardware needs the wrist camera (hal.cameras.wrist) and perception.mode "
+            "'vision' or 'auto'; 'oracle' reads simulator ground truth and is refused on real devices"
         )
     if mode == "auto":
-        log.warning("perception.auto_oracle", reason="vision engine not in this build; using the sim oracle")
+        log.info("perception.auto_oracle", reason="no wrist camera configured; using the sim oracle")
     return OraclePerception(world, cfg.perception.n_points, cfg.perception.energy)
 
 
-def make_policy(cfg: Config, hal: Hal, task: Task) -> Policy:
-    """``policy.name``: ``expert`` (the task's scripted expert) or a registered policy name."""
+_AUTO_LOGGED: set[tuple[str, str]] = set()
+
+
+def policy_label(cfg: Config) -> str:
+    """What ``policy.name`` stands for, for reports: ``auto`` resolved to ``vista`` or
+    ``expert``; a learned variant with its checkpoint file's name."""
+    from vista_rt.policy.learned import shipped_checkpoint
+    from vista_rt.policy.variants import VARIANTS
+
     name = cfg.policy.name
+    if name == "auto":
+        return "vista (shipped)" if shipped_checkpoint(cfg.task.name) is not None else "expert"
+    if name in VARIANTS:
+        path = cfg.policy.checkpoint or shipped_checkpoint(cfg.task.name)
+        return f"{name} ({Path(path).name})" if path is not None else name
+    return name
+
+
+def make_policy(cfg: Config, hal: Hal, task: Task) -> Policy:
+    """``policy.name``: ``auto`` (the task's shipped VISTA checkpoint if there is one, else the
+    task's expert), ``expert``, ``scripted-grasp``, a learned variant name (``vista``, ``dp3``,
+    ...; see :data:`vista_rt.policy.variants.VARIANTS`) loaded from ``policy.checkpoint`` or the
+    task's shipped checkpoint, or a checkpoint path (its variant is the one it was trained as).
+    A checkpoint that does not match the variant, the task or the config's shapes is refused
+    with one line (:class:`SetupError`)."""
+    from vista_rt.policy.variants import VARIANTS
+
+    name = cfg.policy.name
+    if name == "auto":
+        from vista_rt.policy.learned import shipped_checkpoint
+
+        shipped = shipped_checkpoint(task.name)
+        choice = "vista" if shipped is not None else "expert"
+        if (task.name, choice) not in _AUTO_LOGGED:
+            _AUTO_LOGGED.add((task.name, choice))
+            log.info("policy.auto", task=task.name, policy=choice, checkpoint=str(shipped) if shipped else None)
+        if shipped is None:
+            return task.expert(cfg, hal)
+        return _learned(cfg, "vista", shipped)
     if name == "expert":
         return task.expert(cfg, hal)
     if name == "scripted-grasp":
         return scripted_grasp_for(cfg, hal)
-    raise SetupError(f"policy {name!r} is not available; this build has: expert, scripted-grasp")
+    if name in VARIANTS:
+        path = cfg.policy.checkpoint
+        if path is None:
+            from vista_rt.policy.learned import shipped_checkpoint
+
+            path = shipped_checkpoint(task.name)
+            if path is None:
+                raise SetupError(f"policy {name!r} needs policy.checkpoint: no checkpoint ships for task {task.name!r}")
+        return _learned(cfg, name, path)
+    if name.endswith((".json", ".safetensors")) or Path(name).exists():
+        return _learned(cfg, None, Path(name))  # ``--policy PATH``: the checkpoint names its variant
+    raise SetupError(
+        f"policy {name!r} is not available; this build has: auto, expert, scripted-grasp, {', '.join(VARIANTS)}"
+    )
+
+
+def _learned(cfg: Config, variant: str | None, path: Path) -> Policy:
+    from vista_rt.policy.learned import load_learned_policy
+
+    try:
+        return load_learned_policy(cfg, variant, path)
+    except ValueError as exc:  # CheckpointError (a ValueError) and shape checks: one line
+        raise SetupError(" ".join(str(exc).split())) from exc
 
 
 @contextlib.asynccontextmanager

@@ -138,7 +138,17 @@ class PerceptionConfig(StrictModel):
 
 
 class PolicyConfig(StrictModel):
-    name: str = "expert"  # "expert": the task's scripted expert; or a registered policy name
+    # "auto": the task's shipped VISTA checkpoint when there is one, else the expert; "expert":
+    # the task's scripted expert; "scripted-grasp"; or a learned variant name (vista, dp3, ...)
+    name: str = "auto"
+    checkpoint: Path | None = None  # learned variants: checkpoint path; None: the task's shipped one
+    threads: Annotated[int, Field(ge=1, le=64)] = 2  # torch threads for learned-policy inference
+    # start the next inference when the current chunk has at most this many actions left;
+    # None: automatic, ceil(inference p99 / period) + 1 (lockstep: lockstep_latency_s instead of p99)
+    replan_lead: Annotated[int, Field(ge=1, le=64)] | None = None
+    # lockstep only: virtual time an inference takes (the clock holds while it computes, then the
+    # chunk is delivered this long after its observation); 0: delivered at the observation's time
+    lockstep_latency_s: NonNegFloat = 0.0
     n_obs_steps: Annotated[int, Field(ge=1, le=16)] = 2
     n_action_steps: Annotated[int, Field(ge=1, le=64)] = 8
     close_increment: PosFloat = 0.002  # m per tick (scripted controller)
@@ -150,7 +160,8 @@ class PolicyConfig(StrictModel):
 class RecorderConfig(StrictModel):
     enabled: bool = True
     out_dir: Path = Path("runs")
-    cameras: tuple[Literal["global", "wrist"], ...] = ("global", "wrist")
+    # camera streams to record (roles not configured in hal.cameras are skipped)
+    cameras: tuple[Literal["global", "wrist", "tactile"], ...] = ("global", "wrist", "tactile")
     image_every: Annotated[int, Field(ge=1)] = 1  # record every k-th camera frame
     flush_interval_s: Annotated[float, Field(gt=0, le=1.0)] = 0.5
 
@@ -184,7 +195,6 @@ class Config(StrictModel):
     logging: LoggingConfig = LoggingConfig()
     seed: Annotated[int, Field(ge=0)] = 0
     episodes: Annotated[int, Field(ge=1)] = 1
-    disturbance_probability: NonNegFloat = 0.0
 
     @model_validator(mode="after")
     def _cross_checks(self) -> Config:

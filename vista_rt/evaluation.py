@@ -341,10 +341,15 @@ def write_report(report: EvalReport, directory: Path) -> tuple[Path, Path]:
 
 
 def default_name(cfg: Config, objects: Sequence[str]) -> str:
+    from vista_rt.app import policy_label
+
     obj = "-".join(objects) if objects else "default"
     if len(obj) > 40:
         obj = obj[:40]
-    parts = [cfg.task.name, cfg.policy.name, obj, cfg.task.disturbance or "nodist", f"s{cfg.seed}", f"n{cfg.episodes}"]
+    policy = Path(cfg.policy.name).stem if cfg.policy.name.endswith((".json", ".safetensors")) else cfg.policy.name
+    if policy == "auto":
+        policy = policy_label(cfg).split(" ")[0]
+    parts = [cfg.task.name, policy, obj, cfg.task.disturbance or "nodist", f"s{cfg.seed}", f"n{cfg.episodes}"]
     return _SLUG_RE.sub("-", "_".join(parts)).strip("-")
 
 
@@ -398,7 +403,7 @@ async def evaluate(
 ) -> tuple[EvalReport, Path | None]:
     """Run ``cfg.episodes`` seeded episodes and write the results under ``out_dir/<name>/``
     (nothing is written when ``out_dir`` is None). Returns the report and its directory."""
-    from vista_rt.app import run_episodes
+    from vista_rt.app import policy_label, run_episodes
     from vista_rt.configio import config_tree
 
     prep = prepare(cfg)
@@ -434,7 +439,7 @@ async def evaluate(
         return EvalReport(
             name=name,
             task=task.name,
-            policy=cfg.policy.name,
+            policy=policy_label(cfg),
             objects=objects,
             variants=variants,
             disturbance=cfg.task.disturbance,
@@ -507,7 +512,7 @@ def parse_objects(text: str) -> tuple[str, ...]:
     if "all" in items:
         if len(items) > 1:
             raise argparse.ArgumentTypeError("'all' cannot be combined with other variants")
-        return ()
+        return ("all",)
     return items
 
 

@@ -230,6 +230,12 @@ class SimCamera(Camera):
     def _on_reset(self, seed: int | None) -> None:
         if seed is not None:
             self._rng = np.random.default_rng([seed, 7 if self.role == "global" else 11])
+        # frames are due on a grid anchored at the episode's start, so that an episode's frame
+        # times (and so its outcome) do not depend on where it ran in a batch
+        self._grid_t0 = self.world.time
+        self._grid_k = 0
+        self._noise_bank = None  # drawn again from this episode's rng
+        self._last_images = None
 
     # ------------------------------------------------------------------ lifecycle
     async def _open(self) -> None:

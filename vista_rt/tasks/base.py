@@ -67,6 +67,10 @@ class Task(Protocol):
         """The paper's training set; the other variants are "unseen"."""
         ...
 
+    def default_variants(self) -> Sequence[str]:
+        """What an empty ``task.variants`` runs (grasping: [] = the configured ``hal.sim.object``)."""
+        ...
+
     def disturbances(self) -> Sequence[str]:
         """Task-level disturbance names accepted in ``task.disturbance``."""
         ...
@@ -94,10 +98,16 @@ def get_task(name: str) -> Task:
 
 
 def resolve_variants(task: Task, requested: Sequence[str]) -> list[str]:
-    """Expand ``seen`` / ``unseen`` and check names; empty means every variant."""
+    """Expand a variant selection into variant names, in the task's order of request.
+
+    ``seen`` / ``unseen`` are the paper's training and held-out sets, ``all`` every variant, and
+    a task may name further sets in ``variant_groups()`` (cap unscrewing: ``min-scale``,
+    ``max-scale``). An empty selection means the task's ``default_variants()`` (the training
+    set; grasping: none, i.e. the configured ``hal.sim.object``)."""
     names = list(task.variant_names())
     if not requested:
-        return names
+        return list(task.default_variants())
+    groups: dict[str, tuple[str, ...]] = dict(getattr(task, "variant_groups", dict)())
     out: list[str] = []
     seen = list(task.seen_variants())
     for r in requested:
@@ -105,12 +115,15 @@ def resolve_variants(task: Task, requested: Sequence[str]) -> list[str]:
             out += seen
         elif r == "unseen":
             out += [n for n in names if n not in seen]
+        elif r == "all":
+            out += names
+        elif r in groups:
+            out += list(groups[r])
         elif r in names:
             out.append(r)
         else:
-            raise ValueError(
-                f"task {task.name!r} has no variant {r!r}; expected seen, unseen or one of: {', '.join(names)}"
-            )
+            sets = ", ".join(["seen", "unseen", "all", *groups])
+            raise ValueError(f"task {task.name!r} has no variant {r!r}; expected {sets} or one of: {', '.join(names)}")
     if not out:
         raise ValueError(f"task {task.name!r}: the variant selection {list(requested)} is empty")
     return list(dict.fromkeys(out))

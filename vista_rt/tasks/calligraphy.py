@@ -654,6 +654,9 @@ class CalligraphyTask:
     def seen_variants(self) -> list[str]:
         return seen_variant_names()
 
+    def default_variants(self) -> list[str]:
+        return self.seen_variants()
+
     def disturbances(self) -> list[str]:
         return [DISTURBANCE_SHIFT]
 
@@ -661,8 +664,7 @@ class CalligraphyTask:
         return parse_options(cfg.task.options)
 
     def scene_elements(self, cfg: Config) -> list[Any]:
-        requested = cfg.task.variants or ("seen",)
-        scene = CalligraphyScene(resolve_variants(self, requested), self.options(cfg))
+        scene = CalligraphyScene(resolve_variants(self, cfg.task.variants), self.options(cfg))
         return [scene.element()]
 
     def expert(self, cfg: Config, hal: Hal) -> Policy:

@@ -600,6 +600,9 @@ class CapUnscrewingTask:
     def seen_variants(self) -> list[str]:
         return list(SEEN)
 
+    def default_variants(self) -> list[str]:
+        return self.seen_variants()
+
     @staticmethod
     def variant_groups() -> dict[str, tuple[str, ...]]:
         """Named training sets of the paper (multi-object, and the two boundary scales)."""

@@ -614,6 +614,9 @@ class GraspingTask:
     def seen_variants(self) -> list[str]:
         return list(ob.SEEN)
 
+    def default_variants(self) -> list[str]:
+        return []  # the configured hal.sim.object
+
     def disturbances(self) -> list[str]:
         return [KNOCK]
 

@@ -1,0 +1,64 @@
+"""tools/experiments.py: the experiment table is consistent with the tasks, variants and
+datasets it names, and the report turns ``vista-rt eval`` results into tables."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from vista_rt.evaluation import parse_objects
+from vista_rt.policy.variants import VARIANTS
+from vista_rt.tasks.base import get_task, resolve_variants
+from vista_rt.tasks.disturbances import check_disturbance
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def exps() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("experiments", ROOT / "tools" / "experiments.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["experiments"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_experiment_names_real_variants_datasets_objects_and_disturbances(exps: ModuleType) -> None:
+    for exp in exps.EXPERIMENTS.values():
+        task = get_task(exp.task)
+        labels = [t.label for t in exp.trains]
+        assert len(set(labels)) == len(labels), f"{exp.key}: duplicate method labels"
+        for tr in exp.trains:
+            assert tr.variant in VARIANTS, f"{exp.key}: unknown variant {tr.variant}"
+            ds = exps.DATASETS[tr.dataset]
+            assert ds.task == exp.task, f"{exp.key}: {tr.label} trains on a {ds.task} dataset"
+            assert tr.demos <= ds.episodes, f"{exp.key}: {tr.label} wants {tr.demos} demos of {ds.episodes}"
+        for test in exp.tests:
+            assert resolve_variants(task, parse_objects(test.objects))
+            check_disturbance(test.disturbance, task.name, task.disturbances())
+        names = [exps.eval_name(tr, te) for tr in exp.trains for te in exp.tests]
+        assert len(set(names)) == len(names)
+    for ds in exps.DATASETS.values():
+        assert resolve_variants(get_task(ds.task), parse_objects(ds.objects))
+
+
+def test_the_report_tabulates_eval_results(exps: ModuleType, tmp_path: Path) -> None:
+    exp = exps.EXPERIMENTS["grasp-single"]
+    tr, test = exp.trains[0], exp.tests[1]
+    d = tmp_path / exp.key / exps.eval_name(tr, test)
+    d.mkdir(parents=True)
+    summary = {"all": {"n": 10, "SR": 70.0, "FR": 10.0, "damage": 0.0}}
+    (d / "results.json").write_text(json.dumps({"summary": summary, "complete": True, "episodes": 10}))
+    path = exps.report(tmp_path, tmp_path / "no-data", 100)
+    text = path.read_text()
+    assert f"| {tr.label} | {test.name} | 10 | 70.0 | 10.0 | 0.00 |" in text
+    assert (tmp_path / exp.key / "summary.png").stat().st_size > 0
+    saved = json.loads((tmp_path / "summary.json").read_text())
+    assert saved[exp.key]["results"][tr.label][test.name]["SR"] == 70.0
+    assert "cap-multi" not in saved  # nothing evaluated there

@@ -1,0 +1,576 @@
+#!/usr/bin/env python3
+"""The paper's experiments in simulation: datasets, training, ``vista-rt eval`` runs, report.
+
+Every experiment is data (:data:`EXPERIMENTS`): which datasets train which policy variants, and
+which test sets (objects, disturbances) each trained policy is evaluated on, with the same seeds
+for every method so that the comparison is paired. Three steps, each resumable (finished work
+is found on disk and skipped):
+
+    tools/experiments.py datasets                  # record the expert demonstrations (vista-rt record)
+    tools/experiments.py run grasp-single ...      # train what is missing, then evaluate (vista-rt train / eval)
+    tools/experiments.py report                    # tables (JSON + Markdown) and plots under results/
+
+``run`` takes ``--trials`` (episodes per configuration, default 10, the paper's count) and
+``--steps`` (optimiser steps per training run). Evaluation uses the simulator's oracle VDF, the
+perception the datasets were recorded with, so that a comparison isolates the policy.
+``report`` also computes the VDF dispersion during contact per method (from the evaluation
+recordings' perception streams) and the feature cosine-similarity analysis (from the trained
+checkpoints on dataset frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+VISTA_RT = [sys.executable, "-m", "vista_rt.cli"]
+SEED = 5000  # base seed of every evaluation (episode i: SEED + i), the same for every method
+
+
+@dataclass(frozen=True)
+class Dataset:
+    name: str
+    task: str
+    objects: str
+    episodes: int
+    seed: int
+    settings: tuple[str, ...] = ()  # extra --set overrides (the tactile pad for tdf-dm)
+
+    def record_args(self, data: Path) -> list[str]:
+        return [
+            "--set", "perception.mode=oracle",
+            *(a for kv in self.settings for a in ("--set", kv)),
+            "record", "--task", self.task, "--objects", self.objects, "--episodes", str(self.episodes),
+            "--seed", str(self.seed), "--out", str(data / self.name), "--no-images", "--points", "512",
+            "--wrist-points", "256", "--no-progress", "--log-level", "warning",
+        ]  # fmt: skip
+
+
+DATASETS = {
+    d.name: d
+    for d in (
+        Dataset("grasping-multi", "grasping", "seen", 40, 10000),
+        Dataset("grasping-4cm", "grasping", "box-4cm", 20, 20000),
+        Dataset("grasping-multi-tactile", "grasping", "seen", 20, 10000, ("hal.cameras.tactile.backend=sim",)),
+        Dataset("calligraphy", "calligraphy", "seen", 40, 30000),
+        Dataset("cap-multi", "cap-unscrewing", "seen", 40, 40000),
+        Dataset("cap-2cm", "cap-unscrewing", "cap-2cm", 20, 50000),
+        Dataset("cap-6cm", "cap-unscrewing", "cap-6cm", 20, 60000),
+    )
+}
+
+
+@dataclass(frozen=True)
+class Train:
+    label: str  # method name in the tables (dp3-wrist-40 = dp3-wrist trained on 40 demos)
+    variant: str
+    dataset: str
+    demos: int = 20
+
+
+@dataclass(frozen=True)
+class Test:
+    name: str
+    objects: str  # vista-rt eval --objects
+    disturbance: str | None = None
+
+
+@dataclass(frozen=True)
+class Experiment:
+    key: str
+    title: str
+    task: str
+    trains: tuple[Train, ...]
+    tests: tuple[Test, ...]
+    paper: str  # what the paper reports, for the comparison in the report
+    metrics: tuple[str, ...] = ("SR",)
+    record: bool = False  # keep the episodes' perception streams (VDF dispersion analysis)
+
+
+def _trains(dataset: str, variants: Sequence[str], demos: int = 20) -> tuple[Train, ...]:
+    return tuple(Train(v, v, dataset, demos) for v in variants)
+
+
+ALL_VARIANTS = ("vista", "dp3", "dp3-wrist", "vista-abs", "dp3-wrist-abs", "vista-cat", "vista-mlp", "tdf-dm")
+GRASP_UNSEEN = "unseen"
+
+EXPERIMENTS = {
+    e.key: e
+    for e in (
+        Experiment(
+            "grasp-single",
+            "Single-object training (4 cm box), tested on the seen width and unseen widths (OOD scale x action space)",
+            "grasping",
+            _trains("grasping-4cm", ("vista", "vista-abs", "dp3-wrist", "dp3-wrist-abs")),
+            (Test("seen-4cm", "box-4cm"), Test("unseen-widths", "box-1cm,box-1.5cm,box-2cm,box-3cm,box-5cm,box-6cm")),
+            "VISTA 100% SR on every width; DP3-Wrist 0% below 4 cm (closes to the training width, lifts empty); "
+            "absolute-action variants fail to extrapolate",
+            ("SR", "FR", "damage"),
+        ),
+        Experiment(
+            "grasp-multi",
+            "Multi-object training (1.5, 2, 3, 4, 6 cm), tested on seen and unseen objects; all variants",
+            "grasping",
+            (
+                *_trains("grasping-multi", [v for v in ALL_VARIANTS if v != "tdf-dm"]),
+                Train("tdf-dm", "tdf-dm", "grasping-multi-tactile"),
+                Train("dp3-wrist-40", "dp3-wrist", "grasping-multi", 40),
+            ),
+            (Test("seen", "seen"), Test("unseen", GRASP_UNSEEN)),
+            "VISTA 100% SR, 0 drops; DP3-Wrist fails on 1.5/2 cm and over-grips large objects; "
+            "DP3-Wrist-40 better than DP3-Wrist but below VISTA with 20 demos",
+            ("SR", "FR", "damage"),
+            record=True,
+        ),
+        Experiment(
+            "cap-boundary",
+            "Cap unscrewing, boundary-scale training (2 cm only / 6 cm only), tested on every cap",
+            "cap-unscrewing",
+            (
+                Train("vista@2cm", "vista", "cap-2cm"),
+                Train("dp3-wrist@2cm", "dp3-wrist", "cap-2cm"),
+                Train("vista@6cm", "vista", "cap-6cm"),
+                Train("dp3-wrist@6cm", "dp3-wrist", "cap-6cm"),
+            ),
+            (Test("all-caps", "all"),),
+            "min-scale: DP3-Wrist 1/5 at the training scale, over-grips 5-6 cm; max-scale: DP3-Wrist fails on "
+            "2-3 cm; VISTA substantially higher SR in both",
+            ("SR", "DR"),
+        ),
+        Experiment(
+            "cap-multi",
+            "Cap unscrewing, multi-object training (2, 3, 4, 6 cm), tested on seen and unseen (5 cm) caps",
+            "cap-unscrewing",
+            _trains("cap-multi", ("vista", "dp3-wrist")),
+            (Test("seen", "seen"), Test("unseen", "unseen")),
+            "VISTA higher SR and lower DR than DP3-Wrist",
+            ("SR", "DR"),
+            record=True,
+        ),
+        Experiment(
+            "calligraphy",
+            "Calligraphy: HSR, WSR, stroke length / width / SQI on the training platforms and the low out-of-range one",
+            "calligraphy",
+            (
+                *_trains("calligraphy", ("vista", "dp3", "dp3-wrist")),
+                Train("dp3-wrist-40", "dp3-wrist", "calligraphy", 40),
+            ),
+            (Test("seen", "seen"), Test("out-of-range", "unseen")),
+            "VISTA best HSR/WSR and SQI close to the expert; DP3 skips tool retrieval; DP3-Wrist oscillates "
+            "above the paper (dot-like strokes); DP3-Wrist-40 still below VISTA",
+            ("HSR", "WSR", "length (mm)", "width (mm)", "SQI"),
+            record=True,
+        ),
+        Experiment(
+            "robustness",
+            "Robustness: knock-back re-grasp (grasping) and online platform-height change (calligraphy)",
+            "grasping",
+            (
+                Train("vista", "vista", "grasping-multi"),
+                Train("dp3-wrist", "dp3-wrist", "grasping-multi"),
+            ),
+            (Test("knock", "seen", "knock"),),
+            "VISTA re-grasps in 4/5 trials; DP3-Wrist 0/5 (keeps lifting as if holding the object)",
+            ("SR", "regrasps"),
+        ),
+        Experiment(
+            "robustness-calligraphy",
+            "Robustness: platform height changed online while writing",
+            "calligraphy",
+            (Train("vista", "vista", "calligraphy"), Train("dp3-wrist", "dp3-wrist", "calligraphy")),
+            (Test("platform-shift", "seen", "platform-shift"),),
+            "VISTA adapts to the height change; baselines press or lose contact",
+            ("HSR", "WSR", "SQI"),
+        ),
+    )
+}
+
+
+# --------------------------------------------------------------------------- running commands
+
+
+def _run(cmd: list[str], log_path: Path) -> None:
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    t0 = time.monotonic()
+    print(f"$ {' '.join(cmd[2:] if cmd[:3] == VISTA_RT else cmd)}", flush=True)
+    with open(log_path, "w", encoding="utf-8") as log:
+        rc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, check=False).returncode
+    tail = log_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-1:] or [""]
+    print(f"  -> exit {rc} in {time.monotonic() - t0:.0f} s: {tail[0][:160]}", flush=True)
+    if rc != 0:
+        raise SystemExit(f"command failed (exit {rc}); see {log_path}")
+
+
+def checkpoint_dir(out: Path, exp: Experiment, tr: Train, steps: int) -> Path:
+    # checkpoints are shared between experiments that train the same thing the same way
+    slug = f"{DATASETS[tr.dataset].task}-{tr.dataset}-{tr.variant}-d{tr.demos}-s{steps}"
+    return out / "checkpoints" / slug
+
+
+def eval_name(tr: Train, test: Test) -> str:
+    return f"{tr.label.replace('@', '-at-')}--{test.name}"
+
+
+def _wants_wrist(variant: str) -> bool:
+    return "wrist" in variant
+
+
+def train(exp: Experiment, tr: Train, out: Path, data: Path, steps: int, seed: int) -> Path:
+    ckpt = checkpoint_dir(out, exp, tr, steps)
+    if any(ckpt.glob("*.json")) and any(ckpt.glob("*.safetensors")):
+        meta = json.loads(next(p for p in ckpt.glob("*.json")).read_text())
+        if int(meta.get("train", {}).get("step", meta.get("step", steps))) >= steps or meta.get("complete", True):
+            return ckpt
+    ds = data / tr.dataset
+    if not ds.is_dir():
+        raise SystemExit(f"dataset {ds} is missing: run `tools/experiments.py datasets --data {data}` first")
+    cmd = [
+        *VISTA_RT, "train", "--task", DATASETS[tr.dataset].task, "--variant", tr.variant, "--dataset", str(ds),
+        "--demos", str(tr.demos), "--seed", str(seed), "--steps", str(steps), "--out", str(ckpt),
+        "--no-progress", "--overwrite",
+    ]  # fmt: skip
+    _run(cmd, out / "logs" / f"train-{ckpt.name}.log")
+    return ckpt
+
+
+def evaluate(exp: Experiment, tr: Train, test: Test, ckpt: Path, out: Path, trials: int) -> Path:
+    name = eval_name(tr, test)
+    res = out / exp.key / name / "results.json"
+    if res.is_file():
+        done = json.loads(res.read_text())
+        if done.get("complete") and int(done.get("episodes", 0)) >= trials:
+            return res
+    cmd = [
+        *VISTA_RT, "--log-level", "warning", "--set", "perception.mode=oracle",
+        "--set", f"policy.checkpoint={ckpt}",
+    ]  # fmt: skip
+    if not _wants_wrist(tr.variant):
+        cmd += ["--set", "hal.cameras.wrist=null"]  # not an input of this variant; halves the render cost
+    if tr.variant == "tdf-dm":
+        cmd += ["--set", "hal.cameras.tactile.backend=sim"]
+    cmd += [
+        "eval", "--task", exp.task, "--policy", tr.variant, "--objects", test.objects, "--episodes", str(trials),
+        "--seed", str(SEED), "--out", str(out / exp.key), "--name", name, "--no-progress",
+    ]  # fmt: skip
+    if test.disturbance:
+        cmd += ["--disturbance", test.disturbance]
+    if exp.record:
+        runs = out / exp.key / name / "runs"
+        cmd[len(VISTA_RT) :] = [
+            "--set", f"recorder.out_dir={runs}", "--set", "recorder.cameras=[]", *cmd[len(VISTA_RT) :], "--record",
+        ]  # fmt: skip
+    _run(cmd, out / "logs" / f"eval-{exp.key}-{name}.log")
+    return res
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _load(path: Path) -> dict[str, Any] | None:
+    try:
+        data: dict[str, Any] = json.loads(path.read_text())
+        return data
+    except (OSError, ValueError):
+        return None
+
+
+def _cell(v: Any) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.1f}" if abs(v) >= 10 else f"{v:.2f}"
+    return str(v)
+
+
+def experiment_table(exp: Experiment, out: Path) -> tuple[list[str], list[list[str]], dict[str, Any]]:
+    headers = ["method", "test", "n", *exp.metrics]
+    rows: list[list[str]] = []
+    data: dict[str, Any] = {}
+    for tr in exp.trains:
+        for test in exp.tests:
+            res = _load(out / exp.key / eval_name(tr, test) / "results.json")
+            if res is None:
+                continue
+            summ = res["summary"]["all"]
+            data.setdefault(tr.label, {})[test.name] = summ
+            rows.append([tr.label, test.name, str(summ.get("n", "")), *(_cell(summ.get(m)) for m in exp.metrics)])
+    return headers, rows, data
+
+
+def _md(headers: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return out
+
+
+def contact_energy(exp: Experiment, tr: Train, test: Test, out: Path, threshold: float = 0.5) -> np.ndarray:
+    """E_spatial (mm) of every perception frame with c_t >= threshold, over the recorded episodes."""
+    from vista_rt.recording.reader import open_recording
+
+    runs = out / exp.key / eval_name(tr, test) / "runs"
+    values: list[np.ndarray] = []
+    for run in sorted(runs.glob("*")) if runs.is_dir() else []:
+        try:
+            rec = open_recording(run)
+        except (OSError, ValueError):
+            continue
+        for ep in rec.episodes:
+            try:
+                per = ep.stream("perception")
+            except KeyError:
+                continue
+            c = np.asarray(per["c_t"], dtype=np.float64)
+            e = np.asarray(per["energy"], dtype=np.float64) * 1000.0
+            values.append(e[c >= threshold])
+    return np.concatenate(values) if values else np.zeros(0)
+
+
+def _plot_bars(exp: Experiment, data: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metric = exp.metrics[0]
+    labels = [tr.label for tr in exp.trains if tr.label in data]
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(labels) * len(exp.tests)), 3.2))
+    width = 0.8 / max(1, len(exp.tests))
+    x = np.arange(len(labels))
+    for k, test in enumerate(exp.tests):
+        vals = [float(data[lb].get(test.name, {}).get(metric) or 0.0) for lb in labels]
+        ax.bar(x + k * width, vals, width, label=test.name)
+    ax.set_xticks(x + width * (len(exp.tests) - 1) / 2, labels, rotation=20, ha="right")
+    ax.set_ylabel(f"{metric} (%)" if metric in ("SR", "FR", "DR", "HSR", "WSR", "damage") else metric)
+    ax.set_title(exp.key)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_box(groups: dict[str, np.ndarray], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [k for k, v in groups.items() if v.size]
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.0 * len(names)), 3.2))
+    ax.boxplot([groups[n] for n in names], showfliers=False)
+    ax.set_xticks(range(1, len(names) + 1), names, rotation=20, ha="right")
+    ax.set_ylabel("E_spatial during contact (mm)")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def dispersion_section(exp: Experiment, out: Path) -> tuple[list[str], dict[str, Any]]:
+    groups: dict[str, np.ndarray] = {}
+    for tr in exp.trains:
+        groups[tr.label] = np.concatenate([contact_energy(exp, tr, t, out) for t in exp.tests])
+    stats = {
+        k: {
+            "frames": int(v.size),
+            "median_mm": float(np.median(v)),
+            "iqr_mm": float(np.subtract(*np.percentile(v, [75, 25]))),
+            "std_mm": float(np.std(v)),
+        }
+        for k, v in groups.items()
+        if v.size
+    }
+    if not stats:
+        return [], {}
+    _plot_box(groups, out / exp.key / "vdf_dispersion.png", f"{exp.key}: VDF energy during contact")
+    lines = [
+        "",
+        "### VDF during contact (c_t >= 0.5), per method",
+        "",
+        *_md(
+            ["method", "frames", "median (mm)", "IQR (mm)", "std (mm)"],
+            [
+                [k, str(s["frames"]), f"{s['median_mm']:.2f}", f"{s['iqr_mm']:.2f}", f"{s['std_mm']:.2f}"]
+                for k, s in stats.items()
+            ],
+        ),
+        "",
+        "![VDF dispersion](vdf_dispersion.png)",
+    ]
+    return lines, stats
+
+
+def _contact_frames(path: Path, demos: int) -> list[tuple[int, int, str]]:
+    """(episode, first row with c_t >= 0.5 relative to the episode start, variant) of the first
+    ``demos`` episodes whose first contact has 3 frames before and 6 after it."""
+    from vista_rt.record import open_demonstrations
+
+    ds = open_demonstrations(path)
+    c = np.asarray(ds.array("c_t")[:])
+    ends = np.asarray(ds.episode_ends[:demos], dtype=np.int64)
+    variants = [str(v.get("variant", "")) for v in ds.attrs.get("episodes", [])]
+    out: list[tuple[int, int, str]] = []
+    start = 0
+    for e, end in enumerate(ends.tolist()):
+        hit = np.flatnonzero(c[start:end] >= 0.5)
+        if hit.size and 3 <= hit[0] < (end - start) - 6:
+            out.append((e, int(hit[0]), variants[e] if e < len(variants) else str(e)))
+        start = end
+    return out
+
+
+def feature_similarity(out: Path, data: Path, steps: int) -> tuple[list[str], dict[str, Any]]:
+    """Cosine similarity of the encoders' features over six frames of a demonstration around its
+    first contact (3 before, 3 after): ``vista``'s gated deformation feature and ``dp3``'s point
+    cloud feature (the paper's block-diagonal analysis), plus ``vista``'s deformation feature of
+    different objects, each in contact (its cross-object invariance)."""
+    import torch
+
+    from vista_rt.learning.checkpoint import load_checkpoint
+    from vista_rt.learning.data import SequenceSampler, load_demonstrations
+
+    exp = EXPERIMENTS["grasp-multi"]
+    lines = ["", "## Feature similarity (grasp-multi checkpoints, grasping-multi demonstrations)", ""]
+    result: dict[str, Any] = {}
+    contact = _contact_frames(data / "grasping-multi", 20) if (data / "grasping-multi").is_dir() else []
+    if not contact:
+        return [], {}
+    ep0, k0, _ = contact[0]
+    rows = [k0 - 3, k0 - 2, k0 - 1, k0 + 1, k0 + 3, k0 + 5]
+    names = [f"{r - k0:+d}" for r in rows]
+    for label, branch in (("vista", "deformation"), ("dp3", "vision")):
+        tr = next(t for t in exp.trains if t.label == label)
+        ckpt = checkpoint_dir(out, exp, tr, steps)
+        if not any(ckpt.glob("*.json")):
+            continue
+        model, _meta = load_checkpoint(ckpt)
+        demos = load_demonstrations(data / tr.dataset, model.spec, demos=tr.demos)
+        samplers: dict[int, SequenceSampler] = {}
+
+        def feature(e: int, i: int, m: Any = model, br: str = branch, d: Any = demos, sam: Any = samplers) -> Any:
+            if e not in sam:
+                sam[e] = SequenceSampler(
+                    d, [e], m.spec, horizon=m.horizon, n_obs_steps=m.n_obs_steps,
+                    vdf_horizon=m.vdf_horizon, cloud_channels=m.config.cloud_channels,
+                )  # fmt: skip
+            batch = {k: v for k, v in sam[e].torch_batch([i], "cpu").items() if k != "action"}
+            with torch.no_grad():
+                f = getattr(m.encode_parts(batch), br)
+            return f[0].flatten()
+
+        f = torch.stack([feature(ep0, r) for r in rows])
+        f = f / f.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        sim = (f @ f.T).numpy()
+        result[f"{label}_{branch}_around_contact"] = {
+            "episode": ep0,
+            "frames_from_contact": [r - k0 for r in rows],
+            "cosine": sim.round(3).tolist(),
+        }
+        lines += [f"`{label}` {branch} feature, frames relative to first contact (c_t >= 0.5), episode {ep0}:", ""]
+        lines += _md(["", *names], [[n, *(f"{x:.2f}" for x in srow)] for n, srow in zip(names, sim, strict=True)])
+        lines.append("")
+        if label == "vista":
+            picked: dict[str, tuple[int, int]] = {}
+            for e, k, v in contact:
+                picked.setdefault(v, (e, k))
+            objs = sorted(picked)
+            fv = torch.stack([feature(picked[v][0], picked[v][1] + 5) for v in objs])
+            fv = fv / fv.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            simv = (fv @ fv.T).numpy()
+            result["vista_deformation_across_objects"] = {"variants": objs, "cosine": simv.round(3).tolist()}
+            lines += ["`vista` deformation feature 5 frames after first contact, one episode per object:", ""]
+            cells = [[n, *(f"{x:.2f}" for x in srow)] for n, srow in zip(objs, simv, strict=True)]
+            lines += _md(["", *objs], cells)
+            lines.append("")
+    return (lines, result) if result else ([], {})
+
+
+def report(out: Path, data: Path, steps: int) -> Path:
+    lines = [
+        "# The paper's experiments in simulation",
+        "",
+        "Generated by `tools/experiments.py report` from the evaluation results under this directory;",
+        "each configuration's `results.json` / `results.md` were written by `vista-rt eval`.",
+        f"Seeds {SEED}.. for every method (paired), oracle VDF, lockstep simulation.",
+        "",
+    ]
+    summary: dict[str, Any] = {}
+    for exp in EXPERIMENTS.values():
+        headers, rows, table = experiment_table(exp, out)
+        if not rows:
+            continue
+        (out / exp.key).mkdir(parents=True, exist_ok=True)
+        _plot_bars(exp, table, out / exp.key / "summary.png")
+        exp_lines = [f"## {exp.key}: {exp.title}", "", *_md(headers, rows), "", f"Paper: {exp.paper}.", ""]
+        exp_lines += [f"![{exp.key}]({exp.key}/summary.png)", ""]
+        disp_lines, disp = dispersion_section(exp, out) if exp.record else ([], {})
+        exp_lines += [ln.replace("](vdf", f"]({exp.key}/vdf") for ln in disp_lines]
+        cmd = f"tools/experiments.py run {exp.key} && tools/experiments.py report"
+        exp_lines += ["", f"Regenerate: `{cmd}`", ""]
+        lines += exp_lines
+        summary[exp.key] = {"title": exp.title, "results": table, "vdf_contact": disp, "paper": exp.paper}
+        (out / exp.key / "summary.md").write_text("\n".join(exp_lines) + "\n")
+    sim_lines, sim = feature_similarity(out, data, steps)
+    lines += sim_lines
+    summary["feature_similarity"] = sim
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    path = out / "README.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawTextHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    d = sub.add_parser("datasets", help="record the expert demonstration datasets that are missing")
+    r = sub.add_parser("run", help="train what is missing and evaluate")
+    r.add_argument("experiments", nargs="+", choices=[*EXPERIMENTS, "all"])
+    r.add_argument("--trials", type=int, default=10, help="episodes per configuration (default 10)")
+    r.add_argument("--only", nargs="*", default=None, metavar="LABEL", help="only these methods")
+    rp = sub.add_parser("report", help="tables and plots from what has been evaluated")
+    for p in (d, r, rp):
+        p.add_argument("--data", type=Path, default=ROOT / "data", help="datasets directory (default ./data)")
+        p.add_argument("--out", type=Path, default=ROOT / "results", help="results directory (default ./results)")
+        p.add_argument("--steps", type=int, default=3000, help="optimiser steps per training run (default 3000)")
+        p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    args = ap.parse_args(argv)
+    if args.cmd == "datasets":
+        for ds in DATASETS.values():
+            if (args.data / ds.name / "meta").is_dir():
+                print(f"{ds.name}: present")
+                continue
+            _run([*VISTA_RT, *ds.record_args(args.data)], args.out / "logs" / f"record-{ds.name}.log")
+        return 0
+    if args.cmd == "run":
+        keys = list(EXPERIMENTS) if "all" in args.experiments else args.experiments
+        for key in keys:
+            exp = EXPERIMENTS[key]
+            for tr in exp.trains:
+                if args.only is not None and tr.label not in args.only:
+                    continue
+                ckpt = train(exp, tr, args.out, args.data, args.steps, args.seed)
+                for test in exp.tests:
+                    evaluate(exp, tr, test, ckpt, args.out, args.trials)
+        print(f"report: {report(args.out, args.data, args.steps)}")
+        return 0
+    print(f"report: {report(args.out, args.data, args.steps)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
