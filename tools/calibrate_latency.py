@@ -62,6 +62,7 @@ from hw.errors import (  # noqa: E402
 )
 from hw.interfaces import Camera, Hal  # noqa: E402
 from hw.types import DeviceFault, RGBDFrame, Waypoint  # noqa: E402
+from vista_rt.argtypes import positive_float, positive_int  # noqa: E402
 from vista_rt.config import Config  # noqa: E402
 from vista_rt.configio import ConfigError, load_config, resolve_config_path  # noqa: E402
 from vista_rt.console import Console  # noqa: E402
@@ -677,26 +678,6 @@ async def calibrate(cfg: Config, opts: Options, source: str = "") -> LatencyCali
         return await Calibrator(cfg, hal, clock, opts, source).run()
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
-
-
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> Any:
         raise CalibrationError(f"{message} (see '{self.prog} --help')", EXIT_USAGE)
@@ -717,7 +698,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="calibration file to write (default: latency.yaml)",
     )
-    p.add_argument("--trials", type=_positive_int, default=5, metavar="N", help="trials per motion (default 5)")
+    p.add_argument("--trials", type=positive_int, default=5, metavar="N", help="trials per motion (default 5)")
     p.add_argument(
         "--skip",
         action="append",
@@ -726,11 +707,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="leave out arm motion, gripper motion or cameras (repeatable)",
     )
     p.add_argument(
-        "--arm-travel", type=_positive_float, default=0.016, metavar="M", help="ramp length (default 0.016 m)"
+        "--arm-travel", type=positive_float, default=0.016, metavar="M", help="ramp length (default 0.016 m)"
     )
-    p.add_argument("--arm-speed", type=_positive_float, default=0.04, metavar="M/S", help="ramp speed (default 0.04)")
+    p.add_argument("--arm-speed", type=positive_float, default=0.04, metavar="M/S", help="ramp speed (default 0.04)")
     p.add_argument(
-        "--gripper-speed", type=_positive_float, default=0.01, metavar="M/S", help="finger speed (default 0.01 m/s)"
+        "--gripper-speed", type=positive_float, default=0.01, metavar="M/S", help="finger speed (default 0.01 m/s)"
     )
     p.add_argument("--yes", action="store_true", help="do not ask before moving real hardware")
     p.add_argument("--show", type=Path, metavar="FILE", help="print an existing calibration file and exit")

@@ -205,7 +205,8 @@ def _run(cmd: list[str], log_path: Path) -> None:
     log_path.parent.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     t0 = time.monotonic()
-    print(f"$ {' '.join(cmd[2:] if cmd[:3] == VISTA_RT else cmd)}", flush=True)
+    shown = ["vista-rt", *cmd[3:]] if cmd[:3] == VISTA_RT else cmd
+    print("$ " + " ".join(shown), flush=True)
     with open(log_path, "w", encoding="utf-8") as log:
         rc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, check=False).returncode
     tail = log_path.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-1:] or [""]
@@ -228,7 +229,7 @@ def _wants_wrist(variant: str) -> bool:
     return "wrist" in variant
 
 
-def train(exp: Experiment, tr: Train, out: Path, data: Path, steps: int, seed: int) -> Path:
+def train(exp: Experiment, tr: Train, out: Path, data: Path, steps: int, seed: int, threads: int = 2) -> Path:
     ckpt = checkpoint_dir(out, exp, tr, steps)
     if any(ckpt.glob("*.json")) and any(ckpt.glob("*.safetensors")):
         meta = json.loads(next(p for p in ckpt.glob("*.json")).read_text())
@@ -240,7 +241,7 @@ def train(exp: Experiment, tr: Train, out: Path, data: Path, steps: int, seed: i
     cmd = [
         *VISTA_RT, "train", "--task", DATASETS[tr.dataset].task, "--variant", tr.variant, "--dataset", str(ds),
         "--demos", str(tr.demos), "--seed", str(seed), "--steps", str(steps), "--out", str(ckpt),
-        "--no-progress", "--overwrite",
+        "--no-progress", "--overwrite", "--threads", str(threads),
     ]  # fmt: skip
     _run(cmd, out / "logs" / f"train-{ckpt.name}.log")
     return ckpt
@@ -542,6 +543,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("experiments", nargs="+", choices=[*EXPERIMENTS, "all"])
     r.add_argument("--trials", type=int, default=10, help="episodes per configuration (default 10)")
     r.add_argument("--only", nargs="*", default=None, metavar="LABEL", help="only these methods")
+    r.add_argument("--threads", type=int, default=2, help="torch threads per training run (default 2)")
     rp = sub.add_parser("report", help="tables and plots from what has been evaluated")
     for p in (d, r, rp):
         p.add_argument("--data", type=Path, default=ROOT / "data", help="datasets directory (default ./data)")
@@ -563,7 +565,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for tr in exp.trains:
                 if args.only is not None and tr.label not in args.only:
                     continue
-                ckpt = train(exp, tr, args.out, args.data, args.steps, args.seed)
+                ckpt = train(exp, tr, args.out, args.data, args.steps, args.seed, args.threads)
                 for test in exp.tests:
                     evaluate(exp, tr, test, ckpt, args.out, args.trials)
         print(f"report: {report(args.out, args.data, args.steps)}")

@@ -36,6 +36,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
+from vista_rt.argtypes import non_negative_int, positive_float, positive_int
 from vista_rt.console import PROG, Console
 
 if TYPE_CHECKING:
@@ -83,36 +84,6 @@ class _Parser(argparse.ArgumentParser):
 
 
 # --------------------------------------------------------------------------- arguments
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value}")
-    return value
 
 
 def _add_common(p: argparse.ArgumentParser, *, late: bool) -> None:
@@ -177,7 +148,7 @@ def build_parser(console: Console | None = None) -> _Parser:
     run = add("run", "run episodes of a task on the configured HAL and print the results and latency table")
     run.add_argument("--task", choices=TASKS, help="task to run (default: task.name)")
     _add_hal(run)
-    run.add_argument("--episodes", type=_positive_int, metavar="N", help="number of episodes (default: episodes)")
+    run.add_argument("--episodes", type=positive_int, metavar="N", help="number of episodes (default: episodes)")
     mode = run.add_mutually_exclusive_group()
     mode.add_argument(
         "--realtime", dest="time_mode", action="store_const", const="realtime", help="run on the wall clock"
@@ -189,7 +160,9 @@ def build_parser(console: Console | None = None) -> _Parser:
         const="lockstep",
         help="run the simulator on a virtual clock, faster than real time (sim only)",
     )
-    run.add_argument("--seed", type=_seed, metavar="S", help="base seed; episode i uses S + i (default: seed)")
+    run.add_argument(
+        "--seed", type=non_negative_int, metavar="S", help="base seed; episode i uses S + i (default: seed)"
+    )
     run.add_argument("--policy", metavar="NAME_OR_PATH", help="policy name or checkpoint path (default: policy.name)")
     run.add_argument("--no-record", action="store_true", help="do not record the episodes")
     run.add_argument("--out", type=Path, metavar="DIR", help="recordings directory (default: recorder.out_dir)")
@@ -220,13 +193,13 @@ def build_parser(console: Console | None = None) -> _Parser:
     _add_hal(doctor)
     doctor.add_argument(
         "--samples",
-        type=_positive_int,
+        type=positive_int,
         default=10,
         help="frames/states read per device to measure its rate (default 10)",
     )
     doctor.add_argument(
         "--open-timeout",
-        type=_positive_float,
+        type=positive_float,
         metavar="S",
         help="seconds allowed to open each device (default: its own connect/start timeout + 5 s)",
     )
@@ -237,9 +210,9 @@ def build_parser(console: Console | None = None) -> _Parser:
         "measure the VDF noise floor over non-contact motion and write the perception calibration file",
     )
     _add_hal(cal)
-    cal.add_argument("--seconds", type=_positive_float, default=10.0, help="seconds of motion to record (default 10)")
+    cal.add_argument("--seconds", type=positive_float, default=10.0, help="seconds of motion to record (default 10)")
     cal.add_argument(
-        "--percentile", type=_positive_float, default=99.0, help="percentile of |d_i| taken as tau_noise (default 99)"
+        "--percentile", type=positive_float, default=99.0, help="percentile of |d_i| taken as tau_noise (default 99)"
     )
     cal.add_argument("--out", type=Path, metavar="PATH", help="calibration file (default: perception.calibration_file)")
     cal.set_defaults(handler=cmd_calibrate)

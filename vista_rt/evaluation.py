@@ -41,6 +41,8 @@ from typing import TYPE_CHECKING, Any
 
 import structlog
 
+from vista_rt.argtypes import non_negative_int, positive_int
+
 if TYPE_CHECKING:
     from vista_rt.config import Config
     from vista_rt.console import Console
@@ -484,26 +486,6 @@ def _progress(total: int, desc: str, unit: str, enabled: bool) -> Any:
 # --------------------------------------------------------------------------- CLI
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
 def parse_objects(text: str) -> tuple[str, ...]:
     """``seen``, ``unseen``, ``all`` or a comma-separated list of variant names."""
     items = tuple(x.strip() for x in text.split(",") if x.strip())
@@ -525,8 +507,8 @@ def add_task_arguments(p: argparse.ArgumentParser) -> None:
         metavar="SEL",
         help="variants to draw from: seen, unseen, all, or a comma-separated list (default: task.variants)",
     )
-    p.add_argument("--episodes", type=_positive_int, metavar="N", help="number of episodes (default: episodes)")
-    p.add_argument("--seed", type=_seed, metavar="S", help="base seed; episode i uses S + i (default: seed)")
+    p.add_argument("--episodes", type=positive_int, metavar="N", help="number of episodes (default: episodes)")
+    p.add_argument("--seed", type=non_negative_int, metavar="S", help="base seed; episode i uses S + i (default: seed)")
 
 
 def add_eval_parser(subparsers: Any, **parser_kwargs: Any) -> argparse.ArgumentParser:

@@ -59,6 +59,7 @@ import numpy as np
 import numpy.typing as npt
 import structlog
 
+from vista_rt.argtypes import positive_int
 from vista_rt.evaluation import add_task_arguments
 
 if TYPE_CHECKING:
@@ -725,16 +726,6 @@ def open_demonstrations(path: Path | str) -> Dataset:
 # --------------------------------------------------------------------------- CLI
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
 def add_record_parser(subparsers: Any, **parser_kwargs: Any) -> argparse.ArgumentParser:
     """Add the ``record`` command to an argparse subparsers object (extra kwargs go to add_parser)."""
     text = "record expert demonstrations into a 3D Diffusion Policy dataset (zarr)"
@@ -742,12 +733,12 @@ def add_record_parser(subparsers: Any, **parser_kwargs: Any) -> argparse.Argumen
     add_task_arguments(p)
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="dataset directory to create")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
-    p.add_argument("--points", type=_positive_int, default=1024, metavar="P", help="global cloud size (default 1024)")
-    p.add_argument("--wrist-points", type=_positive_int, default=512, metavar="P", help="wrist cloud (default 512)")
+    p.add_argument("--points", type=positive_int, default=1024, metavar="P", help="global cloud size (default 1024)")
+    p.add_argument("--wrist-points", type=positive_int, default=512, metavar="P", help="wrist cloud (default 512)")
     p.add_argument("--no-color", action="store_true", help="point clouds with xyz only (T, P, 3)")
     p.add_argument("--no-images", action="store_true", help="leave the camera images out of the dataset")
     p.add_argument(
-        "--max-attempts", type=_positive_int, metavar="N", help="episodes to run at most (default 2 x episodes + 2)"
+        "--max-attempts", type=positive_int, metavar="N", help="episodes to run at most (default 2 x episodes + 2)"
     )
     p.add_argument("--disturbance", metavar="D", help="record under a disturbance (task- or camera-level)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -18,8 +18,13 @@ from vista_rt.safety.watchdog import Level, SafetyEvent
 
 
 def make_config(tmp_path: Path, **overrides: Any) -> Config:
-    # the task's expert, whatever checkpoints ship: these tests are about the runtime
-    data: dict[str, Any] = {"recorder": {"out_dir": str(tmp_path / "runs")}, "policy": {"name": "expert"}}
+    # the task's expert, whatever checkpoints ship, on the simulator's oracle VDF: these tests are
+    # about the runtime and the experts (test_episode.py runs the vision default on its own)
+    data: dict[str, Any] = {
+        "recorder": {"out_dir": str(tmp_path / "runs")},
+        "policy": {"name": "expert"},
+        "perception": {"mode": "oracle"},
+    }
     for key, value in overrides.items():
         node = data
         parts = key.split("__")

@@ -62,3 +62,27 @@ def test_realtime_mode_runs_the_same_code(tmp_path: Path) -> None:
     assert res.level <= Level.HOLD, res.events
     assert 1.8 <= res.sim_time_s <= 2.6
     assert res.ticks >= 30
+
+
+def test_vision_perception_is_the_default_and_the_expert_grasps_with_it(tmp_path: Path) -> None:
+    from vista_rt.perception.engine import VisionPerception
+
+    cfg = make_config(tmp_path, perception__mode="auto", recorder__enabled=False)
+    seen: list[object] = []
+    import vista_rt.app as app
+
+    original = app.make_perception
+
+    def recording_make(c: object, hal: object) -> object:
+        p = original(c, hal)  # type: ignore[arg-type]
+        seen.append(p)
+        return p
+
+    app.make_perception = recording_make  # type: ignore[assignment]
+    try:
+        res = run(cfg).result
+    finally:
+        app.make_perception = original
+    assert seen and isinstance(seen[0], VisionPerception)  # a wrist camera is configured: vision
+    assert res.success, res.reason
+    assert res.metrics["lift_m"] > 0.04

@@ -142,11 +142,13 @@ def test_chunk_is_the_executed_slice_stamped_with_the_observation_time() -> None
     obs = observation(7)
     chunk = p.predict(obs)
     assert chunk.t0 == obs.t and chunk.dt == PERIOD and len(chunk) == 8
-    # horizon indices 1..8 (n_obs_steps - 1 = 1 onwards): x offsets 1 mm .. 8 mm
-    assert np.allclose(chunk.arm_poses[:, 0] - HOME[0], 0.001 * np.arange(1, 9), atol=1e-6)
+    # arm: a dataset row's target is due one tick after the row, so the pose due at the
+    # observation's tick + i is horizon index i (rows n_obs_steps - 2 = 0 .. 7): 0 .. 7 mm
+    assert np.allclose(chunk.arm_poses[:, 0] - HOME[0], 0.001 * np.arange(0, 8), atol=1e-6)
     assert np.allclose(chunk.times(), obs.t + PERIOD * np.arange(8))
     assert chunk.gripper_targets is None and np.allclose(chunk.gripper_deltas, -0.001)
     assert chunk.index_at(obs.t) == 0  # the first action is the one for the observation's tick
+    # the gripper increments are horizon indices 1..8, applied at their own ticks (constant here)
 
 
 def test_absolute_variant_returns_width_targets() -> None:

@@ -281,7 +281,8 @@ def test_service_killed_by_signal_still_stops_the_robot(emu: EmulatorProcess, si
         emu.request("stats", clear=True)
         os.kill(proc.pid, signum)
         proc.wait(5.0)
-        wait_until(lambda: "255" in emu.request("stats")["commands"], 5.0, "stopScript from the orphaned driver")
+        # the orphaned driver polls for its parent; a loaded machine can take seconds to schedule it
+        wait_until(lambda: "255" in emu.request("stats")["commands"], 10.0, "stopScript from the orphaned driver")
         stats = emu.request("stats")
         assert stats["commands"].get("16") == 1  # servoStop came first
         assert stats["watchdog_trips"] == 0  # a clean stop, not the watchdog

@@ -17,6 +17,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from vista_rt.argtypes import non_negative_int, positive_float, positive_int, ratio
 from vista_rt.policy.variants import VARIANTS
 
 if TYPE_CHECKING:
@@ -31,46 +32,6 @@ DEFAULT_BATCH = 32
 PRESETS = ("fast", "simple-dp3")  # = vista_rt.policy.model.PRESETS (tested; kept here so --help needs no torch)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
-def _ratio(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {text!r}") from None
-    if not 0 <= value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1), got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {value}")
-    return value
-
-
 def add_train_parser(subparsers: Any, **parser_kwargs: Any) -> argparse.ArgumentParser:
     """Add the ``train`` command to an argparse subparsers object (extra kwargs go to add_parser)."""
     text = "train a policy variant (DP3 backbone, VISTA deformation branch) on recorded demonstrations"
@@ -79,21 +40,24 @@ def add_train_parser(subparsers: Any, **parser_kwargs: Any) -> argparse.Argument
     p.add_argument("--variant", choices=tuple(VARIANTS), default="vista", help="policy variant (default vista)")
     p.add_argument("--dataset", type=Path, required=True, metavar="PATH", help="dataset written by 'vista-rt record'")
     p.add_argument(
-        "--demos", type=_positive_int, metavar="K", help="train on the first K episodes (default 20, or all if fewer)"
+        "--demos", type=positive_int, metavar="K", help="train on the first K episodes (default 20, or all if fewer)"
     )
     p.add_argument(
-        "--seed", type=_seed, metavar="S", help="seed of the split, initialisation and sampling (default: seed)"
+        "--seed",
+        type=non_negative_int,
+        metavar="S",
+        help="seed of the split, initialisation and sampling (default: seed)",
     )
     p.add_argument(
         "--steps",
-        type=_positive_int,
+        type=positive_int,
         default=DEFAULT_STEPS,
         metavar="N",
         help=f"optimiser steps (default {DEFAULT_STEPS})",
     )
     p.add_argument(
         "--batch-size",
-        type=_positive_int,
+        type=positive_int,
         default=DEFAULT_BATCH,
         metavar="B",
         help=f"per-process batch (default {DEFAULT_BATCH})",
@@ -104,14 +68,14 @@ def add_train_parser(subparsers: Any, **parser_kwargs: Any) -> argparse.Argument
     p.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available, else cpu")
     p.add_argument("--preset", choices=PRESETS, default="fast", help="model size preset (default fast)")
     p.add_argument("--color", action="store_true", help="feed the clouds' rgb to the point encoders (default xyz)")
-    p.add_argument("--lr", type=_positive_float, default=1e-4, help="peak learning rate (default 1e-4)")
-    p.add_argument("--val-ratio", type=_ratio, default=0.1, help="share of episodes held out (default 0.1)")
+    p.add_argument("--lr", type=positive_float, default=1e-4, help="peak learning rate (default 1e-4)")
+    p.add_argument("--val-ratio", type=ratio, default=0.1, help="share of episodes held out (default 0.1)")
     p.add_argument(
-        "--val-every", type=_positive_int, default=250, metavar="N", help="validate + checkpoint every N steps"
+        "--val-every", type=positive_int, default=250, metavar="N", help="validate + checkpoint every N steps"
     )
     p.add_argument(
         "--threads",
-        type=_positive_int,
+        type=positive_int,
         metavar="N",
         help="torch CPU threads (default one per core; on a machine busy with other work 1 is often much faster)",
     )

@@ -20,9 +20,11 @@ At the start of an episode the history is padded by repeating its oldest tick (D
 
 Chunk: actions ``[To - 1, To - 1 + n_action_steps)`` of the predicted horizon (index ``To - 1``
 is the action for the newest observation's tick), ``t0`` = that observation's time,
-``dt`` = the runtime period. Relative variants give ``gripper_deltas`` (superposed onto the
-measured width at execution), absolute ones ``gripper_targets`` (widths sent as they are,
-through the safety guard). ``reset(seed)`` seeds the diffusion sampler's generator.
+``dt`` = the runtime period. The arm's poses are taken one row earlier, because a dataset row's
+arm target is the waypoint due one tick after its tick (the gripper increment is applied at it).
+Relative variants give ``gripper_deltas`` (superposed onto the measured width at execution),
+absolute ones ``gripper_targets`` (widths sent as they are, through the safety guard).
+``reset(seed)`` seeds the diffusion sampler's generator.
 """
 
 from __future__ import annotations
@@ -279,16 +281,23 @@ class LearnedPolicy:
         need = s.n_obs_steps - 1 + s.n_action_steps
         if a.ndim != 3 or a.shape[0] != 1 or a.shape[2] != ACTION_DIM or a.shape[1] < need:
             raise ValueError(f"model returned actions of shape {a.shape}, expected (1, {s.horizon}, {ACTION_DIM})")
-        sel = a[0, s.n_obs_steps - 1 : s.n_obs_steps - 1 + s.n_action_steps]
-        if not np.all(np.isfinite(sel)):
+        first = s.n_obs_steps - 1
+        sel = a[0, first : first + s.n_action_steps]
+        # A dataset row's arm target is the waypoint the runtime sent at that tick, which is due
+        # one tick later; its gripper increment is applied at the tick itself. So the arm pose
+        # due at tick t_obs + i dt is the prediction for row i - 1 (the row before the newest
+        # observation's for i = 0), and the gripper's is the prediction for row i.
+        arm_rows = np.clip(np.arange(first - 1, first - 1 + s.n_action_steps), 0, None)
+        arm = a[0, arm_rows, :6]
+        if not (np.all(np.isfinite(sel)) and np.all(np.isfinite(arm))):
             raise ValueError("model returned non-finite actions")
         grip = sel[:, 6]
         if self.spec.gripper_action == "relative":
-            return ActionChunk(t0=t_obs, dt=s.period, arm_poses=sel[:, :6], gripper_deltas=grip, label=self.name)
+            return ActionChunk(t0=t_obs, dt=s.period, arm_poses=arm, gripper_deltas=grip, label=self.name)
         return ActionChunk(
             t0=t_obs,
             dt=s.period,
-            arm_poses=sel[:, :6],
+            arm_poses=arm,
             gripper_deltas=np.zeros_like(grip),
             gripper_targets=grip,
             label=self.name,
