@@ -120,6 +120,8 @@ async def service_under_load(seconds: float) -> dict[str, Any]:
             "runtime": {"time_mode": "realtime"},
             "recorder": {"enabled": False},
             "task": {"time_limit_s": seconds},
+            "perception": {"mode": "oracle"},
+            "policy": {"name": "expert"},
         }
     )
     forward = make_torch_load()
@@ -234,7 +236,14 @@ def lockstep_episodes(n: int, record: bool) -> list[str]:
     from vista_rt.config import Config
 
     tmp = tempfile.mkdtemp(prefix="vista-rt-bench-")
-    cfg = Config.model_validate({"recorder": {"enabled": record, "out_dir": tmp}, "episodes": n})
+    cfg = Config.model_validate(
+        {
+            "recorder": {"enabled": record, "out_dir": tmp},
+            "episodes": n,
+            "perception": {"mode": "oracle"},
+            "policy": {"name": "expert"},
+        }
+    )
     summary = asyncio.run(run_episodes(cfg))
     out = []
     ratios = []

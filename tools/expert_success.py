@@ -53,6 +53,8 @@ def _config(args: argparse.Namespace, variants: list[str], episodes: int, seed: 
             "recorder": {"enabled": False},
             "logging": {"level": "warning"},
             "task": task,
+            "policy": {"name": "expert"},
+            "perception": {"mode": args.perception},
             "episodes": episodes,
             "seed": seed,
             # a loaded machine stalls calls in wall time; lockstep physics does not care
@@ -71,6 +73,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--disturbance", default=None)
     p.add_argument("--time-limit", type=float, default=None, help="s; default: the task's own limit")
     p.add_argument("--device-timeout", type=float, default=2.0, help="s, runtime.watchdog.device_timeout_s")
+    p.add_argument(
+        "--perception",
+        choices=("oracle", "vision", "auto"),
+        default="oracle",
+        help="VDF source (default oracle: the figures in the README; vision: the engine on the wrist camera)",
+    )
     p.add_argument("--verbose", action="store_true", help="keep the service's info logs")
     args = p.parse_args(argv)
 
