@@ -89,9 +89,13 @@ async def _playback(recording: Path, scene: SyntheticScene) -> None:
     assert not set(seen) & RECORDED_SKIP, f"skipped frames {sorted(set(seen) & RECORDED_SKIP)} came back"
     assert len(seen) >= RECORDED_FRAMES // 2, f"only {len(seen)} of {RECORDED_FRAMES} frames came back"
     assert status["frames"] == len(seen)
-    missing_before_last = set(range(max(seen))) - set(seen)
-    assert status["dropped"] == len(missing_before_last)
-    assert missing_before_last >= RECORDED_SKIP
+    # a drop counter sees gaps between frames it received: frames lost before the first one
+    # (the pipeline starting up) cannot be counted
+    first = min(seen)
+    assert first < min(RECORDED_SKIP), f"playback began at frame {first}, after the recorded gap"
+    missing = set(range(first, max(seen))) - set(seen)
+    assert status["dropped"] == len(missing)
+    assert missing >= RECORDED_SKIP
     hole_and_plane = check_alignment(frames[0][0].depth, scene)
     assert hole_and_plane > 100
     t_host = [f.t_host for f, _ in frames]
@@ -100,7 +104,7 @@ async def _playback(recording: Path, scene: SyntheticScene) -> None:
     for (f, dropped), k in zip(frames, seen, strict=True):
         assert np.array_equal(f.color, scene.color_image(k))
         assert f.t_device == pytest.approx(scene.timestamp_ms(k) / 1000.0, abs=1e-6)  # the recorded clock
-        assert dropped == len(set(range(k)) - set(seen)), f"frame {k}: {dropped} drops counted"
+        assert dropped == len(set(range(first, k)) - set(seen)), f"frame {k}: {dropped} drops counted"
         assert np.array_equal(f.depth, frames[0][0].depth)  # the scene is static
 
 
