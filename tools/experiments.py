@@ -34,6 +34,8 @@ from typing import Any
 
 import numpy as np
 
+from vista_rt.policy.variants import get_variant
+
 ROOT = Path(__file__).resolve().parents[1]
 VISTA_RT = [sys.executable, "-m", "vista_rt.cli"]
 SEED = 5000  # base seed of every evaluation (episode i: SEED + i), the same for every method
@@ -225,10 +227,6 @@ def eval_name(tr: Train, test: Test) -> str:
     return f"{tr.label.replace('@', '-at-')}--{test.name}"
 
 
-def _wants_wrist(variant: str) -> bool:
-    return "wrist" in variant
-
-
 def train(exp: Experiment, tr: Train, out: Path, data: Path, steps: int, seed: int, threads: int = 2) -> Path:
     ckpt = checkpoint_dir(out, exp, tr, steps)
     if any(ckpt.glob("*.json")) and any(ckpt.glob("*.safetensors")):
@@ -258,9 +256,10 @@ def evaluate(exp: Experiment, tr: Train, test: Test, ckpt: Path, out: Path, tria
         *VISTA_RT, "--log-level", "warning", "--set", "perception.mode=oracle",
         "--set", f"policy.checkpoint={ckpt}",
     ]  # fmt: skip
-    if not _wants_wrist(tr.variant):
+    spec = get_variant(tr.variant)
+    if not spec.wrist_cloud:
         cmd += ["--set", "hal.cameras.wrist=null"]  # not an input of this variant; halves the render cost
-    if tr.variant == "tdf-dm":
+    if spec.tactile:
         cmd += ["--set", "hal.cameras.tactile.backend=sim"]
     cmd += [
         "eval", "--task", exp.task, "--policy", tr.variant, "--objects", test.objects, "--episodes", str(trials),

@@ -48,7 +48,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING
 
 import numpy as np
 import structlog
@@ -57,7 +57,7 @@ from hw.interp import matrix_to_rotvec, rotvec_to_matrix
 from hw.types import FloatArray
 from vista_rt.perception.pointcloud import backproject
 from vista_rt.policy.base import ActionChunk, Observation
-from vista_rt.policy.scripted import trapezoid
+from vista_rt.policy.scripted import tcp_to_fingertip, trapezoid
 
 if TYPE_CHECKING:
     from hw.interfaces import Hal
@@ -504,12 +504,7 @@ def _wrap(a: float) -> float:
 
 def cap_expert_for(cfg: Config, hal: Hal) -> CapExpert:
     """The cap expert with its parameters taken from the service configuration."""
-    tip = cfg.policy.tcp_to_fingertip
-    if tip is None:
-        world = hal.extras.get("sim_world")
-        if world is None:
-            raise ValueError("policy.tcp_to_fingertip must be set for real hardware (metres from TCP to fingertips)")
-        tip = float(cast(Any, world).tcp_to_fingertip())
+    tip = tcp_to_fingertip(cfg, hal)
     g = cfg.hal.gripper
     ws = cfg.safety.workspace
     return CapExpert(

@@ -591,16 +591,23 @@ class ScriptedGrasp:
         return self._chunk(obs, self._toward(obs.gripper[-1].width, p.open_width))
 
 
+def tcp_to_fingertip(cfg: Config, hal: Hal) -> float:
+    """Metres along the tool axis from the TCP to the fingertips: ``policy.tcp_to_fingertip``, or
+    the simulator's geometry when it is not set (required on real hardware)."""
+    tip = cfg.policy.tcp_to_fingertip
+    if tip is not None:
+        return float(tip)
+    world = hal.extras.get("sim_world")
+    if world is None:
+        raise ValueError("policy.tcp_to_fingertip must be set for real hardware (metres from TCP to fingertips)")
+    return float(cast(Any, world).tcp_to_fingertip())
+
+
 def scripted_grasp_for(
     cfg: Config, hal: Hal, *, place_offset: tuple[float, float] = DEFAULT_PLACE_OFFSET, transport: bool = True
 ) -> ScriptedGrasp:
     """The grasp expert with its parameters taken from the service configuration."""
-    tip = cfg.policy.tcp_to_fingertip
-    if tip is None:
-        world = hal.extras.get("sim_world")
-        if world is None:
-            raise ValueError("policy.tcp_to_fingertip must be set for real hardware (metres from TCP to fingertips)")
-        tip = float(cast(Any, world).tcp_to_fingertip())
+    tip = tcp_to_fingertip(cfg, hal)
     g = cfg.hal.gripper
     ws = cfg.safety.workspace
     return ScriptedGrasp(
