@@ -119,6 +119,7 @@ class ArmController:
         self._prev_quat = np.array([1.0, 0.0, 0.0, 0.0])
         self._next_pos = np.zeros(3)
         self._next_quat = np.array([1.0, 0.0, 0.0, 0.0])
+        self._path: tuple[FloatArray, FloatArray] | None = None  # mocap poses of this control period
         self._last_target = np.full(6, np.nan)
         self._resting = False
         self.safety_mode = SafetyMode.NORMAL
@@ -171,6 +172,7 @@ class ArmController:
         q = np.zeros(4)
         mujoco.mju_mulQuat(q, q_tcp, self._q_tcp_g)
         self._next_quat = q
+        self._path = None
 
     def _hold(self, tcp_pose: FloatArray) -> None:
         """Hold ``tcp_pose`` at rest from now on (queue dropped)."""
@@ -181,6 +183,7 @@ class ArmController:
         self._last_target = tcp_pose.copy()
         self._set_next(tcp_pose)
         self._prev_pos, self._prev_quat = self._next_pos.copy(), self._next_quat.copy()
+        self._path = None
         d = self.world.data
         d.mocap_pos[self.world.mocap_id] = self._next_pos
         d.mocap_quat[self.world.mocap_id] = self._next_quat
@@ -213,19 +216,29 @@ class ArmController:
             self._phase = 0
         if self._resting:
             return
-        a = (self._phase or self.control_steps) / self.control_steps
+        if self._path is None:
+            self._path = self._interpolate()
+        k = (self._phase or self.control_steps) - 1
+        d = self.world.data
+        d.mocap_pos[self.world.mocap_id] = self._path[0][k]
+        d.mocap_quat[self.world.mocap_id] = self._path[1][k]
+
+    def _interpolate(self) -> tuple[FloatArray, FloatArray]:
+        """Mocap poses of the physics steps of one control period, from the previous setpoint
+        to the next (linear in position, normalised linear in the quaternion), computed once
+        per period rather than at every step."""
+        a = (np.arange(1, self.control_steps + 1, dtype=np.float64) / self.control_steps)[:, None]
         pos = (1.0 - a) * self._prev_pos + a * self._next_pos
         q0, q1 = self._prev_quat, self._next_quat
         if float(np.dot(q0, q1)) < 0.0:
             q1 = -q1
         quat = (1.0 - a) * q0 + a * q1
-        quat /= np.linalg.norm(quat)
-        d = self.world.data
-        d.mocap_pos[self.world.mocap_id] = pos
-        d.mocap_quat[self.world.mocap_id] = quat
+        quat /= np.sqrt(np.einsum("ij,ij->i", quat, quat))[:, None]
+        return pos, quat
 
     def _control_tick(self) -> None:
         self._prev_pos, self._prev_quat = self._next_pos, self._next_quat
+        self._path = None
         self._resting = False
         if self.cfg.state_latency_s > 0:
             self._history.append(
@@ -258,11 +271,7 @@ class ArmController:
             self.trip_protective_stop(
                 f"TCP contact force {w.gripper_force_norm:.1f} N exceeds {self.cfg.protective_stop_force:.1f} N"
             )
-        if (
-            self.watchdog_period is not None
-            and self.program_running
-            and w.time - self.last_kick > self.watchdog_period
-        ):
+        if self.watchdog_period is not None and self.program_running and w.time - self.last_kick > self.watchdog_period:
             self.program_running = False
             self.stop_reason = (
                 f"robot-side watchdog: not kicked for {w.time - self.last_kick:.3f} s "
@@ -361,8 +370,10 @@ class ArmController:
         if q is None:
             if not self._ik_warned:
                 self._ik_warned = True
-                log.warning("sim arm TCP pose is out of the UR3's reach; joints hold their last value",
-                            tcp_pose=np.round(tcp_pose, 4).tolist())
+                log.warning(
+                    "sim arm TCP pose is out of the UR3's reach; joints hold their last value",
+                    tcp_pose=np.round(tcp_pose, 4).tolist(),
+                )
             return self._joints.copy() if self._joints is not None else np.zeros(6)
         self._ik_warned = False
         self._joints = q
@@ -446,8 +457,13 @@ class SimArm(Arm):
         return self._ctl
 
     def info(self) -> DeviceInfo:
-        return DeviceInfo(kind="arm", backend="sim", model="UR3 (simulated)", serial="sim-arm",
-                          extra={"control_hz": f"{1.0 / self._ctl.period:.0f}"})
+        return DeviceInfo(
+            kind="arm",
+            backend="sim",
+            model="UR3 (simulated)",
+            serial="sim-arm",
+            extra={"control_hz": f"{1.0 / self._ctl.period:.0f}"},
+        )
 
     async def _open(self) -> None:
         self.world.acquire(self)

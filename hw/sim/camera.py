@@ -1,11 +1,15 @@
 """Simulated RealSense cameras: "global" (L515-like, over the workspace) and "wrist"
 (D405-like, on the gripper above the fingers, seeing both inner edges).
 
-Each camera owns one worker thread that creates its GL context and does all its rendering
-(GL contexts are thread-bound): the scene is copied from the shared MjData under
-``world.lock`` (``mjv_updateScene``) and rendered outside it, colour and depth from one
-render pass. Depth is metric (metres along the optical axis), ``0`` where invalid (outside
-``[near, far]``, no surface, holes). Extrinsics are in the OpenCV optical convention
+Each camera owns one worker thread that drives its renderer. By default
+(``hal.sim.renderer: process``) the renderer is a child process with its own GL context and a
+copy of the model: the state the scene is drawn from is copied out of the shared MjData under
+``world.lock`` and the child renders it, so GL work and its Python glue never hold this
+process's GIL while the physics steps (:mod:`hw.sim.render_process`). With ``thread`` the worker
+thread owns the GL context itself and the scene is copied under the lock
+(``mjv_updateScene``) and rendered outside it. Colour and depth come from one render pass.
+Depth is metric (metres along the optical axis), ``0`` where invalid (outside ``[near, far]``,
+no surface, holes). Extrinsics are in the OpenCV optical convention
 (x right, y down, z forward); MuJoCo cameras look down their -z with y up, hence the flip.
 
 Timing follows the device: frames exist at ``fps`` in sim time. In real time the worker
@@ -33,6 +37,7 @@ from hw.errors import BackendUnavailableError, DeviceClosedError, HalConfigError
 from hw.interfaces import Camera
 from hw.registry import BuildContext
 from hw.sim.faults import DeviceWorker
+from hw.sim.gl import GLView, Int32Array
 from hw.types import DeviceInfo, Extrinsics, Float32Array, FloatArray, Intrinsics, RGBDFrame, UInt8Array
 
 if TYPE_CHECKING:
@@ -40,7 +45,6 @@ if TYPE_CHECKING:
 
 log = structlog.get_logger(__name__)
 
-Int32Array = npt.NDArray[np.int32]
 ROLES = {"global": ("base", "L515 (simulated)"), "wrist": ("gripper_root", "D405 (simulated)")}
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 _HOLE_BLOCK = 8  # px: depth holes are zeroed in blocks of this size
@@ -58,84 +62,48 @@ class _Snapshot:
 
 
 class _FrameRenderer:
-    """GL context, MjrContext and scene of one camera; used only on its worker thread."""
+    """One camera's renderer in this process: a :class:`hw.sim.gl.GLView` used only on the
+    camera's worker thread (``snapshot`` copies the world into its scene under the lock)."""
 
     def __init__(self, world: SimWorld, cam_id: int, width: int, height: int) -> None:
         self.world = world
-        model = world.model
         self.width, self.height = width, height
-        self.gl = mujoco.GLContext(width, height)
-        self.gl.make_current()
-        self.con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_50)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self.con)
-        self.con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
-        self.scene = mujoco.MjvScene(model, maxgeom=4000)
-        self.opt = mujoco.MjvOption()
-        self.cam = mujoco.MjvCamera()
-        self.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self.cam.fixedcamid = cam_id
-        self.rect = mujoco.MjrRect(0, 0, width, height)
-        self.rgb = np.empty((height, width, 3), dtype=np.uint8)
-        self.raw = np.empty((height, width), dtype=np.float32)
+        self.view = GLView(world.model, cam_id, width, height)
         self.tex_versions: dict[int, int] = {}
 
     def snapshot(self) -> _Snapshot:
         """Copy the world into the scene (call with world.lock held)."""
         w = self.world
-        mujoco.mjv_updateScene(w.model, w.data, self.opt, None, self.cam, mujoco.mjtCatBit.mjCAT_ALL, self.scene)
+        self.view.update_scene(w.model, w.data)
         return _Snapshot(t_device=w.time, t_host=w.clock.now())
 
     def _upload_textures(self) -> None:
         for tex, version in self.world.texture_versions.items():
             if self.tex_versions.get(tex) != version:
-                mujoco.mjr_uploadTexture(self.world.model, self.con, tex)
+                self.view.upload_texture(self.world.model, tex)
                 self.tex_versions[tex] = version
 
     def render(self) -> tuple[UInt8Array, Float32Array]:
         self._upload_textures()
-        mujoco.mjr_render(self.rect, self.scene, self.con)
-        mujoco.mjr_readPixels(self.rgb, self.raw, self.rect, self.con)
-        near = np.float32(self.scene.camera[0].frustum_near)
-        far = np.float32(self.scene.camera[0].frustum_far)
-        c_coef = -(far + near) / (far - near)
-        d_coef = -(np.float32(2) * far * near) / (far - near)
-        c_coef = np.float32(-0.5) * c_coef - np.float32(0.5)
-        d_coef = np.float32(-0.5) * d_coef
-        raw = self.raw
-        # reversed-Z buffer: float32 keeps ~1e-7 relative precision over [near, far]
-        with np.errstate(divide="ignore"):
-            depth = np.float32(d_coef) / (raw + np.float32(c_coef))
-        depth[raw <= 0.0] = 0.0  # nothing rendered there (the far plane)
-        return np.flipud(self.rgb).copy(), np.flipud(depth).copy()
+        return self.view.render()
 
     def segmentation(self) -> Int32Array:
         """Geom id per pixel (-1: no geom) of the current scene."""
-        flags = self.scene.flags.copy()
-        try:
-            self.scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
-            self.scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
-            mujoco.mjr_render(self.rect, self.scene, self.con)
-            mujoco.mjr_readPixels(self.rgb, None, self.rect, self.con)
-        finally:
-            np.copyto(self.scene.flags, flags)
-        img = self.rgb.astype(np.uint32)
-        segid = img[:, :, 0] + (img[:, :, 1] << 8) + (img[:, :, 2] << 16)
-        ngeom = int(self.scene.ngeom)
-        lut = np.full(ngeom + 2, -1, dtype=np.int32)
-        for i in range(ngeom):
-            g = self.scene.geoms[i]
-            if g.segid != -1 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
-                lut[g.segid + 1] = g.objid
-        segid = np.minimum(segid, ngeom + 1)
-        out: Int32Array = np.flipud(lut[segid]).copy()
-        return out
+        return self.view.segmentation()
 
     def close(self) -> None:
-        try:
-            self.gl.make_current()
-            self.con.free()
-        finally:
-            self.gl.free()
+        self.view.close()
+
+
+def make_renderer(world: SimWorld, cam_id: int, width: int, height: int) -> _FrameRenderer:
+    """The renderer ``hal.sim.renderer`` selects: ``process`` (a child process renders from a
+    copy of the state, so GL work never competes with the simulation for the GIL) or
+    ``thread`` (a GL context on the calling thread)."""
+    if world.config.sim.renderer == "process":
+        from hw.sim.render_process import ProcessRenderer
+
+        return ProcessRenderer(world, cam_id, width, height)
+    return _FrameRenderer(world, cam_id, width, height)
 
 
 class SimCamera(Camera):
@@ -259,7 +227,7 @@ class SimCamera(Camera):
 
     def _start_renderer(self) -> None:
         try:
-            self._renderer = _FrameRenderer(self.world, self.cam_id, self.cfg.width, self.cfg.height)
+            self._renderer = make_renderer(self.world, self.cam_id, self.cfg.width, self.cfg.height)
             with self.world.lock:
                 self._renderer.snapshot()
             self._renderer.render()  # warm-up: the first render compiles shaders (~20 ms)

@@ -54,7 +54,7 @@ from hw.sim.scene import GripperGeometry
 from hw.types import DeviceInfo, Extrinsics, Float32Array, FloatArray, Intrinsics, UInt8Array
 
 if TYPE_CHECKING:
-    from hw.sim.camera import Int32Array
+    from hw.sim.gl import Int32Array
     from hw.sim.world import GripperContacts, SimWorld
 
 log = structlog.get_logger(__name__)

@@ -39,7 +39,8 @@ from hw.sim.scene import SIDES, GripperGeometry, SceneElement, build_mjcf
 from hw.types import EdgeGroundTruth, Float32Array, FloatArray, UInt8Array
 
 if TYPE_CHECKING:
-    from hw.sim.camera import Int32Array, _FrameRenderer
+    from hw.sim.camera import _FrameRenderer
+    from hw.sim.gl import Int32Array
 
 log = structlog.get_logger(__name__)
 
@@ -203,6 +204,7 @@ class SimWorld:
                 b = int(m.body_parentid[b])
             group[g] = grp
         self.geom_group = group
+        self._geom_group_list: list[int] = group.tolist()
         self.gripper_geoms = np.flatnonzero(group > 0)
         self.edge_geoms = {
             s: np.array([int(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, f"{s}_edge_{k}")) for k in range(n)])
@@ -499,11 +501,42 @@ class SimWorld:
         )
 
     def _contact_total(self) -> FloatArray:
-        rows = self._contact_rows()
-        if rows is None:
+        """The net contact force ON the gripper (world frame): the sum of
+        :meth:`_contact_rows`' forces. It runs at every physics step over a handful of
+        contacts, where a plain loop beats a dozen small numpy calls several times over."""
+        d = self.data
+        n = int(d.ncon)
+        if n == 0:
             return np.zeros(3)
-        out: FloatArray = rows[0].sum(axis=0)
-        return out
+        con = d.contact
+        group = self._geom_group_list
+        geoms = con.geom.tolist()
+        adrs = con.efc_address.tolist()
+        dims = con.dim.tolist()
+        efc = d.efc_force
+        frames: list[list[float]] | None = None
+        fx = fy = fz = 0.0
+        for i in range(n):
+            g1, g2 = geoms[i]
+            on1, on2 = group[g1] > 0, group[g2] > 0
+            adr = adrs[i]
+            if on1 == on2 or adr < 0:
+                continue
+            if frames is None:
+                frames = con.frame.tolist()
+            # force on geom2 from geom1 in the contact frame (normal, tangents: elliptic cones),
+            # turned to the gripper side
+            s = 1.0 if on2 else -1.0
+            fn = float(efc[adr]) * s
+            ft1 = ft2 = 0.0
+            if dims[i] >= 3:
+                ft1 = float(efc[adr + 1]) * s
+                ft2 = float(efc[adr + 2]) * s
+            r = frames[i]
+            fx += fn * r[0] + ft1 * r[3] + ft2 * r[6]
+            fy += fn * r[1] + ft1 * r[4] + ft2 * r[7]
+            fz += fn * r[2] + ft1 * r[5] + ft2 * r[8]
+        return np.array([fx, fy, fz])
 
     def tcp_external_force(self) -> FloatArray:
         """Net external wrench ON the gripper assembly from contacts with non-gripper bodies:
@@ -549,13 +582,13 @@ class SimWorld:
         return cfg
 
     def _render_job(self, role: str, segmentation: bool) -> Any:
-        from hw.sim.camera import _FrameRenderer
+        from hw.sim.camera import make_renderer
 
         r = self._renderers.get(role)
         if r is None:
             cfg = self._camera_config(role)
             cam_id = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, role))
-            r = self._renderers[role] = _FrameRenderer(self, cam_id, cfg.width, cfg.height)
+            r = self._renderers[role] = make_renderer(self, cam_id, cfg.width, cfg.height)
         with self.lock:
             r.snapshot()
         if segmentation:
@@ -617,9 +650,7 @@ class SimWorld:
                     if mask.any():
                         in_contact = True
                         force[s] = f[mask].sum(axis=0) @ R
-            poses = {
-                name: np.concatenate([d.xpos[b], d.xquat[b]]) for name, b in self.object_bodies.items()
-            }
+            poses = {name: np.concatenate([d.xpos[b], d.xquat[b]]) for name, b in self.object_bodies.items()}
             return EdgeGroundTruth(
                 t_host=self.clock.now(),
                 width=self.gripper_width(),

@@ -48,10 +48,10 @@ from typing import Generic, TypeVar
 
 import numpy as np
 import structlog
-from scipy.spatial.transform import Rotation
 
 from hw.commands import Approved, EpochSource, claim_guard_key
 from hw.interfaces import ServoCommand
+from hw.interp import quat_conj, quat_from_rotvec, quat_mul, rotvec_from_quat
 from hw.types import ArmLimits, ArmState, FloatArray, GripperCommand, GripperState, Waypoint
 from vista_rt.config import SafetyConfig
 
@@ -205,7 +205,7 @@ class SafetyGuard:
         out_pos = np.empty((n, 3))
         out_rot = np.empty((n, 3))
         prev_p = p0[:3].copy()
-        prev_r = Rotation.from_rotvec(p0[3:])
+        prev_r = quat_from_rotvec(p0[3:])  # unit quaternions [w, x, y, z]
         prev_v: FloatArray | None = None
         prev_dt = 0.0
         t_prev = now
@@ -218,24 +218,24 @@ class SafetyGuard:
             if np.any(prev_p < lo) or np.any(prev_p > hi):
                 clamps.append("outside_workspace")
             # orientation: angular speed
-            r_des = Rotation.from_rotvec(rot_des[k])
-            r_err = (r_des * prev_r.inv()).as_rotvec()
-            angle = float(np.linalg.norm(r_err))
+            r_des = quat_from_rotvec(rot_des[k])
+            r_err = rotvec_from_quat(quat_mul(r_des, quat_conj(prev_r)))
+            angle = _norm3(r_err)
             if angle > self._w_max * dt:
                 clamps.append("angular_speed")
-                r_new = Rotation.from_rotvec(r_err * (self._w_max * dt / angle)) * prev_r
+                r_new = quat_mul(quat_from_rotvec(r_err * (self._w_max * dt / angle)), prev_r)
             else:
                 r_new = r_des
             # position: speed toward the (box-clamped) target
             disp = pos_des[k] - prev_p
-            dist = float(np.linalg.norm(disp))
+            dist = _norm3(disp)
             if dist > self._v_max * dt:
                 clamps.append("speed")
                 disp = disp * (self._v_max * dt / dist)
             v_des = disp / dt
             if prev_v is not None:
                 h = 0.5 * (prev_dt + dt)
-                dv = float(np.linalg.norm(v_des - prev_v))
+                dv = _norm3(v_des - prev_v)
                 lam = 1.0 if dv <= self._a_max * h else self._a_max * h / dv
                 if lam < 1.0:
                     clamps.append("accel")
@@ -247,7 +247,7 @@ class SafetyGuard:
                     v_des = (1.0 - lam) * prev_v + lam * v_des
             p_new = np.clip(prev_p + v_des * dt, b_lo, b_hi)
             out_pos[k] = p_new
-            out_rot[k] = r_new.as_rotvec()
+            out_rot[k] = rotvec_from_quat(r_new)
             prev_v = (p_new - prev_p) / dt
             prev_p, prev_r, prev_dt, t_prev = p_new, r_new, dt, float(ts[k])
         return out_pos, out_rot, n
@@ -311,6 +311,10 @@ def _box_entry(a: FloatArray, b: FloatArray, lo: FloatArray, hi: FloatArray) -> 
         elif a[j] < lo[j] and a[j] < b[j]:
             lam = max(lam, (lo[j] - a[j]) / (b[j] - a[j]))
     return lam
+
+
+def _norm3(v: FloatArray) -> float:
+    return math.sqrt(float(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]))
 
 
 def _dedup(items: list[str]) -> tuple[str, ...]:
