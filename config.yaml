@@ -83,8 +83,6 @@ hal:
                                    #   kinds: camera_stop camera_freeze arm_disconnect arm_protective_stop
                                    #          gripper_timeout device_hang; at_s = sim seconds after episode start
     realtime_factor: 1.0           # sim seconds per wall second (realtime mode only)
-    renderer: process              # process: each sim camera renders in a child process (off the GIL);
-                                   #   thread: on the camera's worker thread in this process
 
 # ---------------------------------------------------------------------------- runtime
 runtime:
@@ -136,10 +134,10 @@ perception:
   n_points: 16                     # N samples along each finger (VDF is N x 4: dxL, dzL, dxR, dzR)
   horizon: 4                       # T frames of VDF given to the policy
   energy:                          # Energy Aggregation Denoising (paper Eq. 3-5)
-    tau_noise: 0.0005              # m, per-point noise floor
-    e_mid: 0.0015                  # m, sigmoid centre
-    k: 4000.0                      # 1/m, sigmoid gain
-    alpha: 0.5                     # EMA factor (0 < alpha <= 1)
+    tau_noise: 0.00005             # m, per-point noise floor (sim camera; a real one: calibrate-noise-floor)
+    e_mid: 0.0002                  # m, sigmoid centre
+    k: 25000.0                     # 1/m, sigmoid gain
+    alpha: 0.8                     # EMA factor (0 < alpha <= 1)
   calibration_file: null           # path written by `vista-rt calibrate-noise-floor`; null: use the values above
 
 # ---------------------------------------------------------------------------- policy

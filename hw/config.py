@@ -238,9 +238,6 @@ class SimWorldConfig(StrictModel):
     object: SimObjectConfig = SimObjectConfig()
     faults: tuple[SimFaultConfig, ...] = ()
     realtime_factor: PosFloat = 1.0  # real-time mode only: sim seconds per wall second
-    # where the sim cameras render: "process" (a child process per camera, off this process's
-    # GIL) or "thread" (a GL context on each camera's worker thread)
-    renderer: Literal["process", "thread"] = "process"
 
 
 class HalConfig(StrictModel):

@@ -1,15 +1,12 @@
 """Simulated RealSense cameras: "global" (L515-like, over the workspace) and "wrist"
 (D405-like, on the gripper above the fingers, seeing both inner edges).
 
-Each camera owns one worker thread that drives its renderer. By default
-(``hal.sim.renderer: process``) the renderer is a child process with its own GL context and a
-copy of the model: the state the scene is drawn from is copied out of the shared MjData under
-``world.lock`` and the child renders it, so GL work and its Python glue never hold this
-process's GIL while the physics steps (:mod:`hw.sim.render_process`). With ``thread`` the worker
-thread owns the GL context itself and the scene is copied under the lock
-(``mjv_updateScene``) and rendered outside it. Colour and depth come from one render pass.
-Depth is metric (metres along the optical axis), ``0`` where invalid (outside ``[near, far]``,
-no surface, holes). Extrinsics are in the OpenCV optical convention
+Each camera owns one worker thread for its calls; the GL work of every camera runs on the
+world's one GL thread (GL contexts are thread-bound; :class:`hw.sim.gl.GLView`), in the order
+the frames were exposed: the scene is copied from the shared MjData under ``world.lock``
+(``mjv_updateScene``) and rendered outside it, colour and depth from
+one render pass. Depth is metric (metres along the optical axis), ``0`` where invalid
+(outside ``[near, far]``, no surface, holes). Extrinsics are in the OpenCV optical convention
 (x right, y down, z forward); MuJoCo cameras look down their -z with y up, hence the flip.
 
 Timing follows the device: frames exist at ``fps`` in sim time. In real time the worker
@@ -21,6 +18,7 @@ HalTimeoutError immediately when none is due.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import math
 import os
 import threading
@@ -33,7 +31,7 @@ import numpy.typing as npt
 import structlog
 
 from hw.config import SimCameraConfig
-from hw.errors import BackendUnavailableError, DeviceClosedError, HalConfigError, HalTimeoutError
+from hw.errors import BackendUnavailableError, DeviceClosedError, HalConfigError, HalError, HalTimeoutError
 from hw.interfaces import Camera
 from hw.registry import BuildContext
 from hw.sim.faults import DeviceWorker
@@ -53,6 +51,7 @@ _HOLE_BLOCK = 8  # px: depth holes are zeroed in blocks of this size
 # offset per frame (~0.1 ms instead of ~2 ms for fresh noise).
 COLOR_READ_NOISE = True
 _START_TIMEOUT_S = 20.0
+_GL_TIMEOUT_S = 10.0
 
 
 @dataclass(slots=True)
@@ -62,48 +61,63 @@ class _Snapshot:
 
 
 class _FrameRenderer:
-    """One camera's renderer in this process: a :class:`hw.sim.gl.GLView` used only on the
-    camera's worker thread (``snapshot`` copies the world into its scene under the lock)."""
+    """One camera's renderer: a :class:`hw.sim.gl.GLView` living on the world's GL thread
+    (:meth:`hw.sim.world.SimWorld.gl_submit`), which draws every camera's frames one after
+    another in the order they were exposed.
+
+    ``snapshot`` (world lock held, any thread) copies the world into the scene and queues the
+    frame at once; ``render`` (the camera's worker thread) waits for it. Rendering the cameras
+    in exposure order on one thread, rather than on a thread each, keeps them from competing
+    with each other and with the physics for the two cores, so the first frame a reader needs
+    is done first."""
 
     def __init__(self, world: SimWorld, cam_id: int, width: int, height: int) -> None:
         self.world = world
         self.width, self.height = width, height
-        self.view = GLView(world.model, cam_id, width, height)
+        self.view: GLView = world.gl_call(lambda: world.gl_adopt(GLView(world.model, cam_id, width, height)))
         self.tex_versions: dict[int, int] = {}
+        self._pending: concurrent.futures.Future[tuple[UInt8Array, Float32Array]] | None = None
 
     def snapshot(self) -> _Snapshot:
-        """Copy the world into the scene (call with world.lock held)."""
+        """Copy the world into the scene (call with world.lock held) and queue its frame."""
+        self._settle()  # the queued frame reads the scene: let it finish first
         w = self.world
         self.view.update_scene(w.model, w.data)
+        self._pending = w.gl_submit(self._draw)
         return _Snapshot(t_device=w.time, t_host=w.clock.now())
 
-    def _upload_textures(self) -> None:
+    def _draw(self) -> tuple[UInt8Array, Float32Array]:  # GL thread
         for tex, version in self.world.texture_versions.items():
             if self.tex_versions.get(tex) != version:
                 self.view.upload_texture(self.world.model, tex)
                 self.tex_versions[tex] = version
+        return self.view.render()
+
+    def _settle(self) -> None:
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            concurrent.futures.wait([pending], timeout=_GL_TIMEOUT_S)
 
     def render(self) -> tuple[UInt8Array, Float32Array]:
-        self._upload_textures()
-        return self.view.render()
+        pending, self._pending = self._pending, None
+        if pending is None:
+            pending = self.world.gl_submit(self._draw)
+        try:
+            return pending.result(_GL_TIMEOUT_S)
+        except concurrent.futures.TimeoutError:
+            raise HalTimeoutError(f"the GL thread did not render within {_GL_TIMEOUT_S:.0f} s") from None
 
     def segmentation(self) -> Int32Array:
         """Geom id per pixel (-1: no geom) of the current scene."""
-        return self.view.segmentation()
+        self._settle()
+        return self.world.gl_call(self.view.segmentation, _GL_TIMEOUT_S)
 
     def close(self) -> None:
-        self.view.close()
-
-
-def make_renderer(world: SimWorld, cam_id: int, width: int, height: int) -> _FrameRenderer:
-    """The renderer ``hal.sim.renderer`` selects: ``process`` (a child process renders from a
-    copy of the state, so GL work never competes with the simulation for the GIL) or
-    ``thread`` (a GL context on the calling thread)."""
-    if world.config.sim.renderer == "process":
-        from hw.sim.render_process import ProcessRenderer
-
-        return ProcessRenderer(world, cam_id, width, height)
-    return _FrameRenderer(world, cam_id, width, height)
+        self._settle()
+        try:
+            self.world.gl_call(self.view.close, _GL_TIMEOUT_S)
+        except HalError:  # the world closed first and freed the view with its GL thread
+            pass
 
 
 class SimCamera(Camera):
@@ -227,7 +241,7 @@ class SimCamera(Camera):
 
     def _start_renderer(self) -> None:
         try:
-            self._renderer = make_renderer(self.world, self.cam_id, self.cfg.width, self.cfg.height)
+            self._renderer = _FrameRenderer(self.world, self.cam_id, self.cfg.width, self.cfg.height)
             with self.world.lock:
                 self._renderer.snapshot()
             self._renderer.render()  # warm-up: the first render compiles shaders (~20 ms)
@@ -328,8 +342,15 @@ class SimCamera(Camera):
             elif self._dropped_now():
                 self._dropped += 1
             else:
-                frame = self._capture()
-                self._publish(frame)
+                try:
+                    frame = self._capture()
+                except HalError as exc:
+                    if not w.closed:
+                        raise
+                    # the world went away before this camera was closed: nothing to draw
+                    log.debug("sim camera frame skipped: the world closed", camera=self.name, error=str(exc))
+                else:
+                    self._publish(frame)
         wait = (self._due() - w.time) / w.config.sim.realtime_factor
         return min(max(wait, 0.0005), 0.05)
 

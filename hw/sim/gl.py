@@ -1,7 +1,8 @@
 """Offscreen MuJoCo rendering of one fixed camera: colour, metric depth and geom segmentation.
 
 :class:`GLView` owns a GL context, an ``MjrContext`` and an ``MjvScene``; every call must come
-from the thread that created it (GL contexts are thread-bound). It renders whatever model and
+from the thread that created it (GL contexts are thread-bound); one thread may own several
+(each call makes its own context current). It renders whatever model and
 data it is handed, so the same code serves a camera rendering in a thread of the simulating
 process and one rendering in a child process from a copy of the state
 (:mod:`hw.sim.render_process`).
@@ -36,17 +37,20 @@ class GLView:
         self.rect = mujoco.MjrRect(0, 0, width, height)
         self.rgb = np.empty((height, width, 3), dtype=np.uint8)
         self.raw = np.empty((height, width), dtype=np.float32)
+        self.closed = False
 
     def update_scene(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Copy the model and data into the scene (needs no GL context)."""
         mujoco.mjv_updateScene(model, data, self.opt, None, self.cam, mujoco.mjtCatBit.mjCAT_ALL, self.scene)
 
     def upload_texture(self, model: mujoco.MjModel, tex: int) -> None:
+        self.gl.make_current()
         mujoco.mjr_uploadTexture(model, self.con, tex)
 
     def render(self) -> tuple[UInt8Array, Float32Array]:
         """Colour and metric depth (metres along the optical axis, 0 where nothing was drawn)
         of the current scene, top row first; new arrays."""
+        self.gl.make_current()  # one thread may draw several views
         mujoco.mjr_render(self.rect, self.scene, self.con)
         mujoco.mjr_readPixels(self.rgb, self.raw, self.rect, self.con)
         near = np.float32(self.scene.camera[0].frustum_near)
@@ -64,6 +68,7 @@ class GLView:
 
     def segmentation(self) -> Int32Array:
         """Geom id per pixel (-1: no geom) of the current scene."""
+        self.gl.make_current()
         flags = self.scene.flags.copy()
         try:
             self.scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
@@ -85,6 +90,10 @@ class GLView:
         return out
 
     def close(self) -> None:
+        """Free the GL resources (idempotent)."""
+        if self.closed:
+            return
+        self.closed = True
         try:
             self.gl.make_current()
             self.con.free()

@@ -25,6 +25,7 @@ _D = (D1, 0.0, 0.0, D4, D5, D6)
 _A = (0.0, A2, A3, 0.0, 0.0, 0.0)
 _ALPHA = (math.pi / 2, 0.0, 0.0, math.pi / 2, -math.pi / 2, 0.0)
 
+
 def dh_transform(i: int, theta: float) -> FloatArray:
     ct, st = math.cos(theta), math.sin(theta)
     ca, sa = math.cos(_ALPHA[i]), math.sin(_ALPHA[i])

@@ -20,11 +20,12 @@ tests, metrics and the explicitly named oracle perception only.
 
 from __future__ import annotations
 
+import concurrent.futures
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import mujoco
 import numpy as np
@@ -32,7 +33,7 @@ import numpy.typing as npt
 import structlog
 
 from hw.config import HalConfig, SimArmConfig, SimCameraConfig, SimGripperConfig
-from hw.errors import HalConfigError, HalError
+from hw.errors import HalConfigError, HalError, HalTimeoutError
 from hw.registry import BuildContext, Clock
 from hw.sim.faults import DeviceWorker, FaultBoard
 from hw.sim.scene import SIDES, GripperGeometry, SceneElement, build_mjcf
@@ -40,8 +41,9 @@ from hw.types import EdgeGroundTruth, Float32Array, FloatArray, UInt8Array
 
 if TYPE_CHECKING:
     from hw.sim.camera import _FrameRenderer
-    from hw.sim.gl import Int32Array
+    from hw.sim.gl import GLView, Int32Array
 
+T = TypeVar("T")
 log = structlog.get_logger(__name__)
 
 StepHook = Callable[["SimWorld"], None]
@@ -143,6 +145,8 @@ class SimWorld:
         self._t0_sim = 0.0
         self.realtime_lag = 0.0
         self._render_worker: DeviceWorker | None = None
+        self._gl: concurrent.futures.ThreadPoolExecutor | None = None  # the cameras' GL thread
+        self._gl_views: list[GLView] = []  # GL views living on it
         self._renderers: dict[str, _FrameRenderer] = {}
         self._index_model()
         self.gripper_force_norm = 0.0  # |net contact force| on the gripper, updated every step
@@ -346,6 +350,12 @@ class SimWorld:
         if self._render_worker is not None:
             self._render_worker.close()
             self._render_worker = None
+        if self._gl is not None:
+            views, self._gl_views = self._gl_views, []
+            for view in views:  # cameras not closed yet lose their context with the world
+                self._gl.submit(view.close)
+            self._gl.shutdown(wait=True)
+            self._gl = None
         self.faults.close()
         self._closed = True
         log.info("sim world closed", sim_time=round(self.time, 4), steps=self.step_count)
@@ -573,6 +583,31 @@ class SimWorld:
         simulated TCP sits between the fingertips (see :attr:`T_tcp_groot`)."""
         return float(self.geometry.finger_length + self.T_tcp_groot[2, 3])
 
+    # ------------------------------------------------------------------ GL thread
+    def gl_submit(self, fn: Callable[[], T]) -> concurrent.futures.Future[T]:
+        """Queue ``fn`` on the world's GL thread, which does the GL work of every camera in
+        submission order (each :class:`hw.sim.gl.GLView` lives there)."""
+        if self._gl is None:
+            if self._closed:
+                raise HalError("the simulated world is closed")
+            self._gl = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="sim-gl")
+        try:
+            return self._gl.submit(fn)
+        except RuntimeError:  # shut down by a concurrent close
+            raise HalError("the simulated world is closed") from None
+
+    def gl_adopt(self, view: GLView) -> GLView:
+        """Register a view made on the GL thread: the world frees it if it closes first."""
+        self._gl_views = [v for v in self._gl_views if not v.closed] + [view]
+        return view
+
+    def gl_call(self, fn: Callable[[], T], timeout: float = 20.0) -> T:
+        """Run ``fn`` on the GL thread and wait for it (blocking: never on the event loop)."""
+        try:
+            return self.gl_submit(fn).result(timeout)
+        except concurrent.futures.TimeoutError:
+            raise HalTimeoutError(f"the sim GL thread did not answer within {timeout:.0f} s") from None
+
     # ------------------------------------------------------------------ direct rendering
     def _camera_config(self, role: str) -> SimCameraConfig:
         cams = {"global": self.config.cameras.global_, "wrist": self.config.cameras.wrist}
@@ -582,13 +617,13 @@ class SimWorld:
         return cfg
 
     def _render_job(self, role: str, segmentation: bool) -> Any:
-        from hw.sim.camera import make_renderer
+        from hw.sim.camera import _FrameRenderer
 
         r = self._renderers.get(role)
         if r is None:
             cfg = self._camera_config(role)
             cam_id = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, role))
-            r = self._renderers[role] = make_renderer(self, cam_id, cfg.width, cfg.height)
+            r = self._renderers[role] = _FrameRenderer(self, cam_id, cfg.width, cfg.height)
         with self.lock:
             r.snapshot()
         if segmentation:

@@ -134,6 +134,51 @@ def test_busy_participant_holds_time() -> None:
     run(main())
 
 
+def test_background_work_lets_time_run_up_to_its_limit_and_holds_the_reader_due_there() -> None:
+    """A participant awaiting background work (a frame rendering) lets time run on to
+    ``until``: a task due before then runs meanwhile, a task due at ``until`` (the frame's
+    reader) wakes only after the work is done, and time never passes ``until`` before."""
+    log: list[tuple[str, float]] = []
+
+    async def main() -> None:
+        c = LockstepClock()
+        c.bind(lambda t: log.append(("advance", t)))
+        release = asyncio.Event()
+
+        async def camera() -> None:
+            with c.participant("camera"):
+                with c.background(until=0.03):
+                    await release.wait()  # the render, done off the loop
+                    log.append(("frame", c.now()))
+                await c.sleep_until(1.0)
+
+        async def early() -> None:
+            with c.participant("early"):
+                await c.sleep_until(0.01)
+                log.append(("early", c.now()))
+                await c.sleep_until(1.0)
+
+        async def reader() -> None:
+            with c.participant("reader"):
+                await c.sleep_until(0.03)
+                log.append(("reader", c.now()))
+                await c.sleep_until(1.0)
+
+        async def renderer() -> None:  # not a participant: the worker finishing the frame
+            for _ in range(20):
+                await asyncio.sleep(0)
+            assert c.now() == 0.03  # time ran on to the limit, not past it
+            release.set()
+
+        await start_all(c, camera(), early(), reader(), renderer())
+
+    run(main())
+    names = [n for n, _ in log if n != "advance"]
+    assert names.index("early") < names.index("frame") < names.index("reader")
+    assert ("frame", 0.03) in log and ("reader", 0.03) in log
+    assert [t for n, t in log if n == "advance"][:2] == [0.01, 0.03]
+
+
 def test_non_participant_is_not_waited_for() -> None:
     async def main() -> None:
         c = LockstepClock()

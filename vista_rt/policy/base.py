@@ -111,6 +111,13 @@ class ActionChunk:
 
 
 class Policy(Protocol):
+    """``predict`` maps an observation window to a timestamped action chunk.
+
+    A policy may also have ``camera_roles``, the camera views ``predict`` reads (a sequence of
+    roles); without it every view counts as read. In lockstep the runtime waits for a frame
+    before the policy runs only when the policy reads that camera (:func:`policy_camera_roles`).
+    """
+
     name: str
     #: True when predict() is cheap enough to run on the event loop (scripted controllers).
     inline: bool
@@ -118,3 +125,9 @@ class Policy(Protocol):
     def reset(self, seed: int) -> None: ...
 
     def predict(self, obs: Observation) -> ActionChunk: ...
+
+
+def policy_camera_roles(policy: object) -> frozenset[str] | None:
+    """The camera roles ``policy`` reads, or None when it does not say (then: every one)."""
+    roles = getattr(policy, "camera_roles", None)
+    return None if roles is None else frozenset(str(r) for r in roles)

@@ -185,6 +185,7 @@ def _plan(
 class CalligraphyExpert:
     name = "calligraphy-expert"
     inline = True
+    camera_roles = ("global",)  # it finds the object (or brush, or bottle) in the global depth
 
     def __init__(self, params: CalligraphyParams) -> None:
         self.p = params

@@ -165,6 +165,7 @@ class Deformation:
 class CapExpert:
     name = "cap-expert"
     inline = True
+    camera_roles = ("global",)  # it finds the object (or brush, or bottle) in the global depth
 
     def __init__(self, params: CapExpertParams) -> None:
         self.p = params

@@ -194,6 +194,7 @@ def roi_points(view: CameraView, lo: FloatArray, hi: FloatArray) -> FloatArray:
 class ScriptedGrasp:
     name = "scripted-grasp"
     inline = True
+    camera_roles = ("global",)  # it finds the object (or brush, or bottle) in the global depth
 
     def __init__(self, params: GraspParams) -> None:
         self.p = params

@@ -115,8 +115,9 @@ class LockstepClock:
     def background(self, until: float) -> Iterator[None]:
         """Let virtual time run on, up to ``until``, while the current participant awaits work
         that does not depend on it (a camera frame rendering from a scene snapshot taken at the
-        exposure time). Time never passes ``until`` before the work is done, so the result is
-        the same as if time had stood still; the physics just overlaps the work."""
+        exposure time). Time never passes ``until`` before the work is done, and a task due at
+        ``until`` itself wakes only after it, so the result is the same as if time had stood
+        still; the physics just overlaps the work."""
         task = asyncio.current_task()
         if task not in self._participants:
             yield
@@ -163,15 +164,15 @@ class LockstepClock:
         self._purge_cancelled()
         if not self._sleepers and not self._background:
             return
-        t = self._sleepers[0][0] if self._sleepers else float("inf")
-        if self._background:
-            t = min(t, min(self._background.values()))
+        limit = min(self._background.values()) if self._background else float("inf")
+        t = min(self._sleepers[0][0] if self._sleepers else float("inf"), limit)
         if t > self._now:
             if self._advance is not None:
                 self._advance(t)
             self._now = t
         woke = False
-        while self._sleepers and self._sleepers[0][0] <= self._now:
+        # A sleeper due at the background limit waits for that work: it may read its result.
+        while self._sleepers and self._sleepers[0][0] <= self._now and self._sleepers[0][0] < limit:
             fut = heapq.heappop(self._sleepers)[2]
             if not fut.done():
                 fut.set_result(None)

@@ -35,7 +35,7 @@ from hw.types import ArmState, DeviceFault, GripperState, RGBDFrame, RobotMode, 
 from vista_rt.config import Config
 from vista_rt.latency import NO_CALIBRATION, LatencyCalibration
 from vista_rt.perception.base import Perception, PerceptionOutput, TrackerStatus
-from vista_rt.policy.base import ActionChunk, CameraView, Observation, Policy
+from vista_rt.policy.base import ActionChunk, CameraView, Observation, Policy, policy_camera_roles
 from vista_rt.runtime.clock import Clock
 from vista_rt.runtime.rings import Rings
 from vista_rt.runtime.scheduler import PeriodicTask
@@ -285,14 +285,30 @@ class Episode:
                 "gripper", "fault", f"gripper fault {s.fault.name}: {s.fault_detail}", Level.STOP
             )
 
+    @property
+    def _perception_reads_frames(self) -> bool:
+        """Vision perception reads the wrist frames; the oracle reads the simulator."""
+        return self.perception.name != "oracle"
+
+    def _frame_needed_after(self, role: str, cam: Camera) -> float:
+        """How long after its exposure a frame is first read: by vision perception (the wrist
+        view), by the policy (the views it reads), or else by nobody before the next frame."""
+        phases = self.cfg.runtime.phases
+        if role == "wrist" and self._perception_reads_frames:
+            return phases.perception
+        roles = policy_camera_roles(self.policy)
+        if roles is None or role in roles:
+            return phases.policy
+        return 1.0 / cam.rate_hz
+
     def _camera_tick_fn(self, role: str, cam: Camera) -> Callable[[int], Awaitable[None]]:
         ring = self.rings.cameras[role]
 
         async def tick(_: int) -> None:
             t0 = time.perf_counter()
             # In lockstep the simulated camera exposes now and renders while physics runs on;
-            # the frame must be in its ring by the time perception runs.
-            with self.clock.background(until=self.clock.now() + self.cfg.runtime.phases.perception):
+            # the frame must be in its ring by the time its first reader runs.
+            with self.clock.background(until=self.clock.now() + self._frame_needed_after(role, cam)):
                 frame = await self._read_frame(role, cam)
             if frame is None:
                 return
@@ -336,7 +352,7 @@ class Episode:
         )
         frame: RGBDFrame | None = None
         wrist = self.rings.cameras.get("wrist")
-        if wrist is not None and self.perception.name != "oracle":
+        if wrist is not None and self._perception_reads_frames:
             e = wrist.latest()
             if e is not None:
                 frame = RGBDFrame(
