@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
+import threading
+
 import mujoco
 import numpy as np
 import pytest
@@ -142,5 +145,55 @@ def test_depth_noise_holes_and_dropped_frames() -> None:
         finally:
             await wrist.close()
             await cam.close()
+
+    run(main())
+
+
+def test_every_camera_draws_on_the_worlds_one_gl_thread_in_exposure_order() -> None:
+    hal, world, clock = build()
+    order: list[tuple[str, str]] = []
+
+    async def main() -> None:
+        cams = [hal.cameras["global"], hal.cameras["wrist"]]
+        for cam in cams:
+            await cam.open()
+        try:
+            for cam in cams:
+                r = cam._renderer  # type: ignore[attr-defined]
+                draw = r._draw
+
+                def traced(draw: object = draw, role: str = cam.name) -> object:
+                    order.append((role, threading.current_thread().name))
+                    return draw()  # type: ignore[operator]
+
+                r._draw = traced
+            clock.advance(0.05)
+            # the wrist is exposed first this time: it is drawn first
+            frames = await asyncio.gather(cams[1].read(2.0), cams[0].read(2.0))
+            assert all(f.color.std() > 5 for f in frames)
+        finally:
+            for cam in cams:
+                await cam.close()
+
+    try:
+        run(main())
+    finally:
+        world.close()
+    assert [role for role, _ in order] == ["wrist", "global"]
+    assert len({thread for _, thread in order}) == 1 and order[0][1].startswith("sim-gl")
+
+
+def test_a_world_closed_before_its_cameras_frees_their_views() -> None:
+    hal, world, clock = build()
+
+    async def main() -> None:
+        cam = hal.cameras["wrist"]
+        await cam.open()
+        clock.advance(0.05)
+        await cam.read(2.0)
+        view = cam._renderer.view  # type: ignore[attr-defined]
+        world.close()
+        assert view.closed
+        await cam.close()  # no error: the view went with the world
 
     run(main())
