@@ -11,11 +11,18 @@ near the camera; depth holes) the engine runs over every episode in order and re
   the oracle's own detection is printed as the reference.
 
     MUJOCO_GL=egl .venv/bin/python tools/eval_perception.py --episodes 6
+    # tuning: other seeds (never the held-out ones), the capture kept between runs
+    MUJOCO_GL=egl .venv/bin/python tools/eval_perception.py --episodes 12 --seed0 70000 --cache /tmp/t.pkl
+
+The reference is the simulator's ground truth: the capture runs the expert on the oracle
+perception (``perception.mode: oracle``), and every frame is processed with its own capture
+time and the gripper state of its tick, as in the service.
 """
 
 from __future__ import annotations
 
 import argparse
+import pickle
 import sys
 from pathlib import Path
 
@@ -74,7 +81,7 @@ def run_condition(cap: Capture, condition: str, seed: int) -> dict[str, float]:
             depth = holes(depth, rng, 0.05)
         from hw.types import RGBDFrame
 
-        out = eng.process(RGBDFrame(i, 0.0, 0.0, color, depth, "eval"), s.gripper, 0.0)
+        out = eng.process(RGBDFrame(i, s.t_frame, s.t_frame_device, color, depth, "eval"), s.gripper, 0.0)
         if out.valid:
             errs.append(np.abs(out.vdf - s.oracle_vdf) * 1000.0)
         det, tru, odet = out.c_t > 0.5, bool(s.gt.in_contact), s.oracle_c > 0.5
@@ -112,12 +119,33 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=6)
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument(
+        "--seed0",
+        type=int,
+        default=EVAL_SEED0,
+        help=f"first episode seed (default {EVAL_SEED0}, the held-out set; tune on another range)",
+    )
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    ap.add_argument("--cache", type=Path, help="pickle of the capture: read if it exists, else written")
     args = ap.parse_args()
     import torch
 
-    torch.set_num_threads(2)
-    print(f"capturing {args.episodes} held-out episodes (seeds {EVAL_SEED0}+, eval hue bands) ...", flush=True)
-    cap = capture(args.episodes, EVAL_SEED0, "eval", every=1, progress=False)
+    torch.set_num_threads(args.threads)
+    cap: Capture | None = None
+    key = (args.episodes, args.seed0)
+    if args.cache is not None and args.cache.is_file():
+        with args.cache.open("rb") as f:
+            cached_key, cached = pickle.load(f)
+        if cached_key == key:
+            cap = cached
+            print(f"capture read from {args.cache}", flush=True)
+    if cap is None:
+        held_out = " (held-out)" if args.seed0 == EVAL_SEED0 else ""
+        print(f"capturing {args.episodes} episodes (seeds {args.seed0}+{held_out}, eval hue bands) ...", flush=True)
+        cap = capture(args.episodes, args.seed0, "eval", every=1, progress=False)
+        if args.cache is not None:
+            with args.cache.open("wb") as f:
+                pickle.dump((key, cap), f)
     print(f"{len(cap.samples)} frames, {sum(s.gt.in_contact for s in cap.samples)} in contact", flush=True)
     for cond in ("clean", "occluded", "depth-holes"):
         r = run_condition(cap, cond, args.seed)

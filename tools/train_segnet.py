@@ -53,6 +53,8 @@ class Sample:
     oracle_vdf: np.ndarray
     oracle_c: float
     episode: int
+    t_frame: float = 0.0  # the wrist frame's t_host (capture time), s
+    t_frame_device: float = 0.0
 
 
 @dataclass
@@ -119,7 +121,16 @@ def capture(n_episodes: int, seed0: int, split: str, every: int = 1, progress: b
             "height": float(rng.uniform(0.04, 0.08)),
             "position_noise": 0.02,
         }
-        cfg = Config.model_validate({"recorder": {"enabled": False}, "seed": seed, "hal": {"sim": {"object": obj}}})
+        cfg = Config.model_validate(
+            {
+                "recorder": {"enabled": False},
+                "seed": seed,
+                "hal": {"sim": {"object": obj}},
+                # the reference: simulator ground truth drives the expert and gives oracle_vdf / oracle_c
+                # (the vision default would compare the engine against itself)
+                "perception": {"mode": "oracle"},
+            }
+        )
 
         class _Cap:
             name = "capture"
@@ -155,6 +166,8 @@ def capture(n_episodes: int, seed0: int, split: str, every: int = 1, progress: b
                             oracle_vdf=out.vdf,
                             oracle_c=out.c_t,
                             episode=self.ep,
+                            t_frame=float(wrist.t_host),
+                            t_frame_device=float(wrist.t_device),
                         )
                     )
                 return out

@@ -123,10 +123,14 @@ class RuntimeConfig(StrictModel):
 class EnergyConfig(StrictModel):
     """Energy Aggregation Denoising (paper Eq. 3-5)."""
 
-    tau_noise: NonNegFloat = 0.0005  # m, per-point noise floor
-    e_mid: NonNegFloat = 0.0015  # m, sigmoid centre
-    k: PosFloat = 4000.0  # 1/m, sigmoid gain
-    alpha: Annotated[float, Field(gt=0, le=1)] = 0.5  # EMA factor
+    # Defaults for the simulated wrist camera (tools/eval_perception.py, tuned on seeds outside
+    # the held-out set): its free-finger VDF stays under ~0.1 mm, and contact shows as
+    # 0.2-0.5 mm of energy one or two frames after first touch. A real camera's noise floor
+    # comes from `vista-rt calibrate-noise-floor` (perception.calibration_file).
+    tau_noise: NonNegFloat = 0.00005  # m, per-point noise floor
+    e_mid: NonNegFloat = 0.0002  # m, sigmoid centre
+    k: PosFloat = 25000.0  # 1/m, sigmoid gain (c_raw(0) = 0.7 %)
+    alpha: Annotated[float, Field(gt=0, le=1)] = 0.8  # EMA factor
 
 
 class PerceptionConfig(StrictModel):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -45,3 +46,39 @@ def test_refuses_when_contact_happens(tmp_path: Path) -> None:
     assert code != 0
     assert "contact detected" in err.getvalue() and len(err.getvalue().strip().splitlines()) == 1
     assert not (tmp_path / "c.yaml").exists()
+
+
+def _recording(energy_mm: float, frames: int = 60) -> object:
+    from vista_rt.perception.calibrate import Recording
+
+    rng = np.random.default_rng(1)
+    widths = list(np.linspace(0.02, 0.08, frames))
+    vdfs = [rng.normal(0.0, 0.0004, (16, 4)) for _ in range(frames)]  # a noisy, uncalibrated camera
+    return Recording(widths, vdfs, [0.9] * frames, [energy_mm / 1000.0] * frames, [], 0, "cam", False)
+
+
+@pytest.mark.parametrize(("energy_mm", "written"), [(0.5, True), (3.0, False)])
+def test_refusal_needs_contact_level_energy_not_the_sim_tuned_e_mid(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, energy_mm: float, written: bool
+) -> None:
+    # the default E_mid (0.2 mm) is tuned for the simulated camera: a real camera's noise before
+    # calibration exceeds it (and drives c_t over 0.5) without any contact
+    import vista_rt.perception.calibrate as cal
+
+    rec = _recording(energy_mm)
+
+    async def fake_record(cfg: Config, seconds: float) -> object:
+        return rec
+
+    monkeypatch.setattr(cal, "record", fake_record)
+    out, err = io.StringIO(), io.StringIO()
+    cfg = _cfg(tmp_path)
+    assert cfg.perception.energy.e_mid * 1000 < energy_mm
+    code = run(cfg, Console(out, err), seconds=3.0, percentile=99.5)
+    assert (code == 0) is written, err.getvalue()
+    assert (tmp_path / "c.yaml").exists() is written
+    if written:
+        c = load_calibration(tmp_path / "c.yaml")
+        assert c.e_mid >= cfg.perception.energy.e_mid and c.tau_noise > 0
+    else:
+        assert "contact detected" in err.getvalue()

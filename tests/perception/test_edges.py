@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -64,6 +65,39 @@ def test_finger_profile_recovers_contact_line() -> None:
     truth = -0.04 + 0.01 * prof.s**2 * 0.1
     assert np.max(np.abs(prof.x[ok] - truth[ok])) < 3e-4
     assert np.max(np.abs(prof.z[ok])) < 3e-4  # contact line is mid-height
+
+
+def _strip(rng: np.random.Generator, y0: float, y1: float, n: int = 24) -> np.ndarray:
+    """One finger's strip between y0 and y1: contact face at x = -25.8 mm (z over the height),
+    top face at z = +11 mm behind it (x from -30 to -26 mm)."""
+    face = np.column_stack([np.full(n, -0.0258), rng.uniform(y0, y1, n), rng.uniform(-0.011, 0.009, n)])
+    top = np.column_stack([rng.uniform(-0.030, -0.0262, n // 2), rng.uniform(y0, y1, n // 2), np.full(n // 2, 0.011)])
+    return np.vstack([face, top])
+
+
+def test_profile_ignores_a_cluster_of_strays_beyond_the_contact_face() -> None:
+    # the object's pixels mislabelled as finger, 2 mm past the face and at the top's height:
+    # an upper percentile of x took them for the face and the top face for contact face
+    # (millimetres of false dz); the densest-face rule keeps both faces
+    shape = FingerShape()
+    rng = np.random.default_rng(3)
+    y0, y1 = 0.040, 0.0433  # one bin of 24
+    strays = np.column_stack([np.linspace(-0.0242, -0.0237, 4), np.full(4, 0.041), [0.0098, 0.011, 0.0123, 0.0135]])
+    prof = finger_profile(np.vstack([_strip(rng, y0, y1), strays]), "left", shape)
+    i = 12
+    assert prof.x[i] == pytest.approx(-0.0258, abs=1e-4)
+    assert prof.z[i] == pytest.approx(0.0, abs=1e-4)
+
+
+def test_profile_of_a_tip_seen_end_on_has_no_height_estimate() -> None:
+    # only a vertical face (no flat top face behind it): the height is unknown, not "the
+    # highest cluster minus half the height"
+    shape = FingerShape()
+    rng = np.random.default_rng(4)
+    y = rng.uniform(0.0767, 0.08, 13)
+    face = np.column_stack([np.full(13, -0.0275), y, rng.uniform(-0.011, 0.005, 13)])
+    prof = finger_profile(face, "left", shape)
+    assert np.isnan(prof.z[23]) and np.isnan(prof.x[23])
 
 
 def test_profile_without_contact_face_gives_no_estimate() -> None:

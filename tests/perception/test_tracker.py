@@ -61,7 +61,20 @@ def test_low_coverage_fails_the_gate() -> None:
     tr = EdgeTracker()
     for _ in range(3):
         step(tr, labels())
-    assert step(tr, labels(), cov=0.1) is TrackState.DEGRADED
+    assert step(tr, labels(), cov=0.04) is TrackState.DEGRADED  # less than two bins of 24
+
+
+def test_a_finger_cut_short_by_an_occluder_is_still_tracked() -> None:
+    # an occluder near the camera leaves a short piece of each finger (root or tip): that piece
+    # keeps the tracker in TRACK, so the energy of what is seen still updates c_t
+    tr = EdgeTracker()
+    for _ in range(3):
+        step(tr, labels())
+    short = np.zeros((H, W), dtype=np.uint8)
+    short[20:32, 60:68] = 1  # 96 px: the roots only
+    short[20:32, 144:152] = 2
+    for _ in range(5):
+        assert step(tr, short, cov=0.1) is TrackState.TRACK
 
 
 def test_roi_memory_rejects_far_blobs_and_follows_motion() -> None:

@@ -136,12 +136,18 @@ def test_decay_drives_confidence_to_zero() -> None:
 
 
 def test_contact_separates_from_noise() -> None:
-    """The mechanism's purpose: isolated outliers stay gated, coherent deformation does not."""
+    """The mechanism's purpose: isolated outliers stay gated, coherent deformation does not.
+
+    How large an isolated outlier the field average absorbs scales with the sigmoid centre:
+    one point of N displaced by ``d`` adds ``(d - tau_noise) / N`` to the energy, so with the
+    sim camera's E_mid of 0.2 mm a single point up to ~3 mm stays below it (the old 1.5 mm
+    centre absorbed ~24 mm, at the price of detecting contact 5 frames late)."""
     cfg = EnergyConfig()
+    n = 16
     rng = np.random.default_rng(0)
-    noise = rng.normal(0.0, cfg.tau_noise / 4, size=(16, 4))
+    noise = rng.normal(0.0, cfg.tau_noise / 4, size=(n, 4))
     outlier = noise.copy()
-    outlier[3] = [0.01, 0.0, 0.0, 0.0]  # one large tracking outlier
+    outlier[3] = [0.5 * n * cfg.e_mid, 0.0, 0.0, 0.0]  # one large tracking outlier (1.6 mm)
     contact = noise.copy()
     contact[4:12, 0] += 0.006
     contact[4:12, 2] -= 0.006  # both fingers bend over a region

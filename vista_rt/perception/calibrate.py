@@ -14,9 +14,11 @@ tick the vision engine measures the VDF (without a rest bias). Afterwards:
   (A contact probe -- closing on a known object and placing ``E_mid`` between the contact and
   non-contact energy distributions -- refines them; see the report of tools/eval_perception.py.)
 
-The file is refused (exit 1, one line) when contact was detected during the run: ``c_t``
-above 0.5 with the configured energy constants, or any energy above ``E_mid``, or -- in
-the simulator -- ground-truth finger contact.
+The file is refused (exit 1, one line) when contact was detected during the run: any energy
+above ``max(E_mid, CONTACT_ENERGY_M)`` with the configured ``tau_noise``, or -- in the
+simulator -- ground-truth finger contact. (``c_t`` with the configured constants is not a
+criterion: those are tuned for the simulated camera, and an uncalibrated camera's noise alone
+can push it over 0.5.)
 """
 
 from __future__ import annotations
@@ -39,6 +41,11 @@ from vista_rt.config import Config, EnergyConfig
 log = structlog.get_logger(__name__)
 
 MIN_WIDTH = 0.02  # m: the fingers never close further during calibration (no self-contact)
+# m of E_spatial (with the configured tau_noise, before the rest bias is known) that only contact
+# reaches: a grasp squeezes to several mm (policy.grip_energy). The configured E_mid is tuned for
+# the simulated camera (0.2 mm) and an uncalibrated real camera's noise and rest bias can exceed
+# it -- which is what this command measures -- so it alone cannot tell contact.
+CONTACT_ENERGY_M = 0.0015
 DEFAULT_OUT = Path("calibration/perception.yaml")
 PERCENTILES = (50.0, 90.0, 95.0, 99.0, 99.5, 99.9, 100.0)
 N_WIDTH_BINS = 8
@@ -206,7 +213,7 @@ def run(cfg: Config, console: Any, seconds: float = 10.0, percentile: float = 99
     base = cfg.perception.energy
     c_max = max(rec.c_t)
     e_max = max(rec.energy)
-    if c_max > 0.5 or e_max > base.e_mid or any(rec.gt_contact):
+    if e_max > max(base.e_mid, CONTACT_ENERGY_M) or any(rec.gt_contact):
         why = f"c_t peaked at {c_max:.2f}, energy at {1000 * e_max:.2f} mm"
         if any(rec.gt_contact):
             why += f", simulator contact in {sum(rec.gt_contact)} ticks"

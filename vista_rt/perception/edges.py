@@ -8,9 +8,12 @@ Steps (paper, "Physics-Aware Encoding Engine"):
    gripper-root frame G and binned along the finger axis ``y``. Each finger's segmented
    "anterior inner edge" strip shows two faces to the wrist camera: the inner contact face
    (normal along ±x) and the narrow top face (normal +z). Per bin the contact-face line is
-   recovered robustly: ``x`` is the median ``x`` of the contact-face points, ``z`` the median
-   ``z`` of the top-face points minus the finger's half height (the line sits mid-height on
-   the contact face, like the simulator's ground truth).
+   recovered robustly: the contact face is the ``x`` most of the points below the top face
+   share, the top face the ``z`` most of the points behind the contact face share (stray
+   pixels beyond either are ignored; a bin without both faces has no estimate); ``x`` is the
+   median ``x`` of the contact-face points, ``z`` the median ``z`` of the top-face points
+   minus the finger's half height (the line sits mid-height on the contact face, like the
+   simulator's ground truth).
 3. :class:`EdgeSpline` -- ``x(s)`` and ``z(s)`` over normalised arc length ``s = y / L`` are
    fitted by least-squares cubic B-splines on a FIXED clamped knot vector
    with a small second-difference penalty (a P-spline), so every edge is the same small
@@ -125,16 +128,55 @@ def finger_profile(
             continue
         xs = sign * p[:, 0]  # larger = closer to the contact face
         zs = p[:, 2]
-        x_face = float(np.percentile(xs, 97))
-        top = xs < x_face - tol  # behind the contact face: the top face
-        z_top = float(np.median(zs[top])) if int(top.sum()) >= 2 else float(np.percentile(zs, 90))
-        face = (zs < z_top - tol) & (xs > x_face - 2.0 * tol)  # below the top face: the contact face
-        if int(face.sum()) < max(min_points, p.shape[0] // 5):
+        need = max(min_points, p.shape[0] // 5)
+        # 1. a first top-face height: the height most points share (the flat top face)
+        z0 = _densest(zs, tol)
+        # 2. the contact face: the x most of the points below the top face share
+        below = zs < z0 - tol
+        if int(below.sum()) < need:
             continue  # the contact face is hidden here (e.g. behind the object): no estimate
-        x_face = float(np.median(xs[face]))
+        x_face = _densest(xs[below], tol)
+        # 3. the top face proper, behind the contact face; without one (the tip seen end-on, a
+        #    vertical face) the height is unknown, and so is this bin
+        top = xs < x_face - tol
+        if int(top.sum()) < 2:
+            continue
+        z_top = _densest(zs[top], tol)
+        plateau = top & (np.abs(zs - z_top) <= tol)
+        xp = xs[plateau]
+        if float(xp.max() - xp.min()) < 0.5 * tol:
+            continue
+        z_top = _median(zs[plateau])
+        face = (zs < z_top - tol) & (np.abs(xs - x_face) <= 2.0 * tol)
+        if int(face.sum()) < need:
+            continue
+        x_face = _median(xs[face])
         x_out[i] = sign * x_face
         z_out[i] = z_top - shape.half_height
     return Profile(centres, x_out, z_out, counts)
+
+
+def _densest(v: FloatArray, tol: float) -> float:
+    """The value with the most values within ``tol`` of it (ties: the largest), refined to the
+    median of those values. A finger's faces are dense lines in the strip -- the contact face
+    in ``x``, the flat top face in ``z`` -- while stray pixels beyond them (the object or
+    background mislabelled as finger, the tip's end face) are few; an upper percentile, as
+    used before, followed the strays and moved the edge by up to millimetres."""
+    w = np.sort(v)
+    hi = np.searchsorted(w, w + tol, side="right")
+    lo = np.searchsorted(w, w - tol, side="left")
+    cnt = hi - lo
+    best = int(w.size - 1 - np.argmax(cnt[::-1]))  # the last (largest) of the densest
+    a, b = int(lo[best]), int(hi[best])  # the values within tol of it: w[a:b], sorted
+    n = b - a
+    return float(0.5 * (w[a + (n - 1) // 2] + w[a + n // 2]))
+
+
+def _median(v: FloatArray) -> float:
+    """``np.median`` for the few points of one bin, without its per-call overhead."""
+    w = np.sort(v)
+    n = w.size
+    return float(0.5 * (w[(n - 1) // 2] + w[n // 2]))
 
 
 def clamped_knots(n_interior: int, degree: int = 3) -> FloatArray:

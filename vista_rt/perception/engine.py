@@ -11,12 +11,17 @@ the undeformed edge at the measured width (:func:`.vdf.sample_vdf`), 1-D depth c
 
 from __future__ import annotations
 
+import bisect
+import dataclasses
+import math
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import structlog
 import torch
 
@@ -55,6 +60,52 @@ class RestBias:
         a = float(np.clip((width - w[j]) / max(w[j + 1] - w[j], 1e-9), 0.0, 1.0))
         out: FloatArray = (1 - a) * self.bias[j] + a * self.bias[j + 1]
         return out
+
+
+class WidthHistory:
+    """The last few gripper states, to read the opening at a camera frame's capture time.
+
+    The rest edges are placed at the opening the fingers had when the frame was exposed, not
+    at the (usually newer) gripper state of this tick: while closing at 25 mm/s one tick of
+    camera lag would otherwise read as 0.6 mm of deformation per finger. Between two states
+    the width is interpolated linearly; after the newest one it is extrapolated with that
+    state's measured speed (at most ``max_extrapolate_s``); before the oldest one it is held.
+    Fixed size (``capacity`` states).
+    """
+
+    def __init__(self, capacity: int = 8, max_extrapolate_s: float = 0.1) -> None:
+        if capacity < 1 or max_extrapolate_s < 0:
+            raise ValueError(f"need capacity >= 1 and max_extrapolate_s >= 0, got {capacity}, {max_extrapolate_s}")
+        self._states: deque[GripperState] = deque(maxlen=capacity)
+        self.max_extrapolate_s = max_extrapolate_s
+
+    def clear(self) -> None:
+        self._states.clear()
+
+    def add(self, state: GripperState) -> None:
+        if self._states and state.t_host < self._states[-1].t_host:
+            self._states.clear()  # time went backwards (a new episode without reset): start over
+        if self._states and state.t_host == self._states[-1].t_host:
+            self._states[-1] = state
+        else:
+            self._states.append(state)
+
+    def at(self, t: float) -> float:
+        """The opening (m) at host time ``t``."""
+        if not self._states:
+            raise ValueError("no gripper state yet")
+        last = self._states[-1]
+        if not math.isfinite(t) or t >= last.t_host:
+            dt = min(t - last.t_host, self.max_extrapolate_s) if math.isfinite(t) else 0.0
+            return float(last.width + last.speed * dt)
+        first = self._states[0]
+        if t <= first.t_host:
+            return float(first.width)
+        ts = [s.t_host for s in self._states]
+        j = bisect.bisect_right(ts, t)
+        a, b = self._states[j - 1], self._states[j]
+        f = (t - a.t_host) / (b.t_host - a.t_host)
+        return float(a.width + f * (b.width - a.width))
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,31 +163,54 @@ class VisionPerception:
         self._seq = 0
         self._s = np.linspace(0.0, 1.0, self.n_points)
         self._last_vdf: Float32Array = np.zeros((self.n_points, 4), dtype=np.float32)
-        self._scaled: tuple[tuple[int, int], FloatArray] | None = None
+        self._widths = WidthHistory()
+        self._last_frame: tuple[int, float] | None = None
+        self._last_out: PerceptionOutput | None = None
+        self._sample_grid: tuple[tuple[int, int], npt.NDArray[np.intp], npt.NDArray[np.intp]] | None = None
         self.last: FrameDiagnostics | None = None
 
     # ------------------------------------------------------------------ protocol
     def reset(self) -> None:
         self._gate.reset()
         self.tracker.reset()
+        self._widths.clear()
         self._seq = 0
+        self._last_frame = None
+        self._last_out = None
         self._last_vdf = np.zeros((self.n_points, 4), dtype=np.float32)
         self.last = None
 
     def process(self, wrist: RGBDFrame | None, gripper: GripperState, t: float) -> PerceptionOutput:
+        self._widths.add(gripper)
         if wrist is None:
             state = self.tracker.update(_EMPTY, (0.0, 0.0))
             return self._emit(t, state, None, fresh=False)
-        vdf, diag = self.vdf_of(wrist.color, wrist.depth, gripper.width)
+        key = (int(wrist.seq), float(wrist.t_host))
+        if self._last_out is not None and key == self._last_frame:
+            # the same frame again (no new one since the last tick): nothing new was measured, so
+            # neither the tracker nor the EMA advances; the output keeps the frame's capture time
+            out = dataclasses.replace(self._last_out, seq=self._seq)
+            self._seq += 1
+            return out
+        vdf, diag = self.vdf_of(wrist.color, wrist.depth, self._widths.at(float(wrist.t_host)))
         self.last = diag
-        return self._emit(float(wrist.t_host), diag.state, vdf, fresh=True)
+        self._last_frame = key
+        out = self._emit(float(wrist.t_host), diag.state, vdf, fresh=True)
+        self._last_out = out
+        return out
 
     # ------------------------------------------------------------------ pipeline
     def segment(self, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Network labels ``(h, w)`` at network resolution and the depth resized to match."""
+        """Network labels ``(h, w)`` at network resolution and the depth resized to match.
+
+        The depth is sampled nearest-neighbour at the full-resolution pixels of
+        :meth:`_grid` (what ``cv2.INTER_NEAREST`` picks), so every value keeps the exact pixel
+        coordinates it was measured at for back-projection.
+        """
         h, w = INPUT_HW
         rgb = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
-        d = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        rows, cols = self._grid(depth.shape[:2])
+        d = depth[rows[:, None], cols[None, :]]
         x = np.empty((1, 4, h, w), dtype=np.float32)
         x[0, :3] = rgb.transpose(2, 0, 1) * np.float32(1.0 / 255.0)
         x[0, 3] = np.clip(d, 0.0, DEPTH_RANGE_M) * np.float32(1.0 / DEPTH_RANGE_M)
@@ -144,23 +218,28 @@ class VisionPerception:
             labels = self.model(torch.from_numpy(x))[0].argmax(0).numpy().astype(np.uint8)
         return labels, d
 
-    def _scaled_K(self, full_hw: tuple[int, int]) -> FloatArray:
-        if self._scaled is None or self._scaled[0] != full_hw:
+    def _grid(self, full_hw: tuple[int, int]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+        """Full-resolution row and column of each network-resolution depth sample:
+        ``floor(i * full / small)``, the pixel ``cv2.INTER_NEAREST`` reads."""
+        if self._sample_grid is None or self._sample_grid[0] != full_hw:
             h, w = INPUT_HW
-            sx, sy = w / full_hw[1], h / full_hw[0]
-            K = self.K.copy()
-            K[0, 0] *= sx
-            K[1, 1] *= sy
-            K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-            K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-            self._scaled = (full_hw, K)
-        return self._scaled[1]
+            rows = np.minimum((np.arange(h) * (full_hw[0] / h)).astype(np.intp), full_hw[0] - 1)
+            cols = np.minimum((np.arange(w) * (full_hw[1] / w)).astype(np.intp), full_hw[1] - 1)
+            self._sample_grid = (full_hw, rows, cols)
+        return self._sample_grid[1], self._sample_grid[2]
 
-    def points_of(self, mask: np.ndarray, depth: np.ndarray, K: FloatArray) -> FloatArray:
-        """Back-project the masked pixels with valid depth into G, ``(P, 3)``."""
+    def points_of(self, mask: np.ndarray, depth: np.ndarray, full_hw: tuple[int, int]) -> FloatArray:
+        """Back-project the masked pixels with valid depth into G, ``(P, 3)``.
+
+        ``mask`` and ``depth`` are at network resolution; each sample is back-projected at the
+        full-resolution pixel it was read from (:meth:`_grid`) with the camera's intrinsics.
+        """
+        rows, cols = self._grid(full_hw)
         v, u = np.nonzero(mask & (depth > 0))
         z = depth[v, u].astype(np.float64)
-        pts = np.column_stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z])
+        K = self.K
+        uf, vf = cols[u].astype(np.float64), rows[v].astype(np.float64)
+        pts = np.column_stack([(uf - K[0, 2]) * z / K[0, 0], (vf - K[1, 2]) * z / K[1, 1], z])
         g = pts @ self.T[:3, :3].T + self.T[:3, 3]
         L, hz = self.shape.length, self.shape.half_height
         # only where a finger can be: mislabelled occluder or background pixels fall outside
@@ -196,18 +275,19 @@ class VisionPerception:
         """VDF ``(N, 4)`` of one frame (filled) and the tracker's verdict (advances the tracker)."""
         labels, d_small = self.segment(color, depth)
         seg = self.tracker.segment(labels)
-        K = self._scaled_K(depth.shape[:2])
+        full_hw = (int(depth.shape[0]), int(depth.shape[1]))
         profs = tuple(
-            finger_profile(self.points_of(seg.masks[i], d_small, K), side, self.shape, n_bins=self.n_bins)
+            finger_profile(self.points_of(seg.masks[i], d_small, full_hw), side, self.shape, n_bins=self.n_bins)
             for i, side in enumerate(("left", "right"))
         )
         cov = (profs[0].coverage, profs[1].coverage)
         state = self.tracker.update(seg, cov)
         rest_l, rest_r = self.rest_edges(width)
         raw = sample_vdf(self.edge_of(profs[0]), self.edge_of(profs[1]), rest_l, rest_r, self.n_points)
-        vdf = fill_missing(raw)
-        if self.rest_bias is not None:
-            vdf = (vdf - self.rest_bias.at(width)).astype(np.float32)
+        bias = self.rest_bias.at(width) if self.rest_bias is not None else None
+        vdf = fill_missing(anchor_root(raw, bias))
+        if bias is not None:
+            vdf = (vdf - bias).astype(np.float32)
         return vdf, FrameDiagnostics(state=state, masks=seg.masks, coverage=cov, profiles=(profs[0], profs[1]))
 
     def _emit(self, t: float, state: TrackState, vdf: Float32Array | None, fresh: bool) -> PerceptionOutput:
@@ -240,6 +320,22 @@ class VisionPerception:
 
 _NOTHING = FingerQuality(area=0, components=0, overlap=0.0)
 _EMPTY = Segmented(masks=np.zeros((2, 1, 1), dtype=bool), quality=(_NOTHING, _NOTHING))  # a missing frame
+
+
+def anchor_root(raw: Float32Array, bias: FloatArray | None = None) -> Float32Array:
+    """Pin the root sample of each observed finger to its rest position where it was not seen.
+
+    The fingers are clamped at the root: whatever the load, the edge leaves the root at its
+    undeformed position (``d_0 = 0``, or the calibrated rest bias there). When the root part of
+    a finger is hidden (an occluder near the camera), depth completion then interpolates from
+    the root to the first visible sample instead of holding that sample's deformation all the
+    way to the root. A finger with no observed sample stays unknown (all NaN)."""
+    out = raw.copy()
+    seen: npt.NDArray[np.bool_] = np.asarray(np.isfinite(out).any(axis=0))
+    for c in range(out.shape[1]):
+        if seen[c] and not np.isfinite(out[0, c]):
+            out[0, c] = 0.0 if bias is None else bias[0, c]
+    return out
 
 
 def mirror_hidden(vdf: Float32Array, hidden_left: bool) -> Float32Array:

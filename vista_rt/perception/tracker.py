@@ -10,7 +10,8 @@ discarded (spurious blobs, the object, occluder edges). Quality gates per finger
 * at most ``max_components`` connected components after cleaning,
 * consistency: the share of the mask inside the dilated last good mask >= ``min_overlap``,
 * profile coverage (fraction of the finger's length with an edge estimate, measured by the
-  engine after back-projection) >= ``min_coverage``.
+  engine after back-projection) >= ``min_coverage`` (low on purpose: a finger cut in half
+  by an occluder is still tracked, see :func:`vista_rt.perception.engine.anchor_root`).
 
 State machine::
 
@@ -56,11 +57,16 @@ class TrackState(enum.Enum):
 
 @dataclass(frozen=True, slots=True)
 class TrackerGates:
-    min_area: int = 60
+    min_area: int = 30  # px at network resolution: the root or tip an occluder leaves still counts
     max_area: int = 6000
     max_components: int = 3
     min_overlap: float = 0.6
-    min_coverage: float = 0.35
+    # a short piece of the finger is often all an occluder near the camera leaves (the root
+    # above it or the tip below it); the root anchor and depth completion fill in the rest, and
+    # the energy of that piece still separates contact from free motion
+    # (tools/eval_perception.py). 0.08: two of the engine's 24 bins, the least an edge spline
+    # is fitted to.
+    min_coverage: float = 0.08
     acquire_frames: int = 2
     lost_after: int = 5
     roi_dilate_px: int = 9
