@@ -238,6 +238,9 @@ class SimWorldConfig(StrictModel):
     object: SimObjectConfig = SimObjectConfig()
     faults: tuple[SimFaultConfig, ...] = ()
     realtime_factor: PosFloat = 1.0  # real-time mode only: sim seconds per wall second
+    # where the sim cameras draw: "process" (a child process per camera, off this process's
+    # GIL) or "thread" (the world's one GL thread in this process)
+    renderer: Literal["process", "thread"] = "process"
 
 
 class HalConfig(StrictModel):

@@ -261,7 +261,7 @@ def lockstep_episodes(n: int, record: bool) -> list[str]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0, help="length of each timed window (s)")
-    ap.add_argument("--episodes", type=int, default=3, help="lockstep grasp episodes to time")
+    ap.add_argument("--episodes", type=int, default=6, help="lockstep grasp episodes to time")
     args = ap.parse_args()
     import logging
 

@@ -467,7 +467,7 @@ class SimArm(Arm):
 
     async def _open(self) -> None:
         self.world.acquire(self)
-        self._worker = DeviceWorker(self.name, self.world.faults)
+        self._worker = DeviceWorker(self.name, self.world.faults, inline=self.world.lockstep)
 
     async def _close(self) -> None:
         worker, self._worker = self._worker, None

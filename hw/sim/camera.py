@@ -1,10 +1,13 @@
 """Simulated RealSense cameras: "global" (L515-like, over the workspace) and "wrist"
 (D405-like, on the gripper above the fingers, seeing both inner edges).
 
-Each camera owns one worker thread for its calls; the GL work of every camera runs on the
-world's one GL thread (GL contexts are thread-bound; :class:`hw.sim.gl.GLView`), in the order
-the frames were exposed: the scene is copied from the shared MjData under ``world.lock``
-(``mjv_updateScene``) and rendered outside it, colour and depth from
+Each camera owns one worker thread for its calls. Its frames are drawn, by default
+(``hal.sim.renderer: process``), by a child process holding a copy of the model: the state the
+scene is drawn from is copied out of the shared MjData under ``world.lock`` at exposure and the
+child renders it while the physics runs on, off this process's GIL
+(:mod:`hw.sim.render_process`). With ``thread`` they are drawn on the world's one GL thread in
+exposure order (GL contexts are thread-bound; :class:`hw.sim.gl.GLView`): the scene is copied
+under the lock (``mjv_updateScene``) and rendered outside it. Colour and depth come from
 one render pass. Depth is metric (metres along the optical axis), ``0`` where invalid
 (outside ``[near, far]``, no surface, holes). Extrinsics are in the OpenCV optical convention
 (x right, y down, z forward); MuJoCo cameras look down their -z with y up, hence the flip.
@@ -118,6 +121,17 @@ class _FrameRenderer:
             self.world.gl_call(self.view.close, _GL_TIMEOUT_S)
         except HalError:  # the world closed first and freed the view with its GL thread
             pass
+
+
+def make_renderer(world: SimWorld, cam_id: int, width: int, height: int) -> _FrameRenderer:
+    """The renderer ``hal.sim.renderer`` selects: ``process`` (a child process draws from a copy
+    of the state, so GL work never competes with the simulation for the GIL) or ``thread``
+    (on the world's GL thread in this process)."""
+    if world.config.sim.renderer == "process":
+        from hw.sim.render_process import ProcessRenderer
+
+        return ProcessRenderer(world, cam_id, width, height)
+    return _FrameRenderer(world, cam_id, width, height)
 
 
 class SimCamera(Camera):
@@ -241,7 +255,7 @@ class SimCamera(Camera):
 
     def _start_renderer(self) -> None:
         try:
-            self._renderer = _FrameRenderer(self.world, self.cam_id, self.cfg.width, self.cfg.height)
+            self._renderer = make_renderer(self.world, self.cam_id, self.cfg.width, self.cfg.height)
             with self.world.lock:
                 self._renderer.snapshot()
             self._renderer.render()  # warm-up: the first render compiles shaders (~20 ms)

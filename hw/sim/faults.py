@@ -161,8 +161,14 @@ class DeviceWorker:
         on_start: Callable[[], None] | None = None,
         on_stop: Callable[[], None] | None = None,
         periodic: Callable[[], float] | None = None,
+        inline: bool = False,
     ) -> None:
         self.name = name
+        #: run :meth:`call` on the caller's thread when nothing is queued and no hang is armed
+        #: (lockstep sim devices: their calls are computations, never blocking I/O)
+        self.inline = inline
+        self._outstanding = 0  # submitted calls not finished (or cancelled) yet
+        self._count_lock = threading.Lock()
         self._faults = faults
         self._on_start = on_start
         self._on_stop = on_stop
@@ -247,10 +253,23 @@ class DeviceWorker:
         if self._closed:
             raise DeviceClosedError("device worker is closed", device=self.name)
         fut: concurrent.futures.Future[T] = concurrent.futures.Future()
+        with self._count_lock:
+            self._outstanding += 1
+        fut.add_done_callback(self._done)
         self._queue.put((fut, fn))
         return fut
 
+    def _done(self, _: concurrent.futures.Future[Any]) -> None:
+        with self._count_lock:
+            self._outstanding -= 1
+
     async def call(self, fn: Callable[[], T], timeout: float, what: str) -> T:
+        if self.inline and self._outstanding == 0 and not self._faults.hang_pending(self.name):
+            # lockstep: a sim call is a short computation that cannot block; nothing is queued
+            # ahead of it and no hang is armed, so the thread hop would only cost time
+            if self._closed:
+                raise DeviceClosedError("device worker is closed", device=self.name)
+            return fn()
         fut = self.submit(fn)
         try:
             async with asyncio.timeout(timeout):

@@ -42,6 +42,7 @@ from hw.types import EdgeGroundTruth, Float32Array, FloatArray, UInt8Array
 if TYPE_CHECKING:
     from hw.sim.camera import _FrameRenderer
     from hw.sim.gl import GLView, Int32Array
+    from hw.sim.render_process import RenderServer
 
 T = TypeVar("T")
 log = structlog.get_logger(__name__)
@@ -147,6 +148,8 @@ class SimWorld:
         self._render_worker: DeviceWorker | None = None
         self._gl: concurrent.futures.ThreadPoolExecutor | None = None  # the cameras' GL thread
         self._gl_views: list[GLView] = []  # GL views living on it
+        self._render_server: RenderServer | None = None  # the cameras' render process
+        self._render_server_lock = threading.Lock()
         self._renderers: dict[str, _FrameRenderer] = {}
         self._index_model()
         self.gripper_force_norm = 0.0  # |net contact force| on the gripper, updated every step
@@ -350,6 +353,9 @@ class SimWorld:
         if self._render_worker is not None:
             self._render_worker.close()
             self._render_worker = None
+        if self._render_server is not None:
+            self._render_server.close()
+            self._render_server = None
         if self._gl is not None:
             views, self._gl_views = self._gl_views, []
             for view in views:  # cameras not closed yet lose their context with the world
@@ -596,6 +602,19 @@ class SimWorld:
         except RuntimeError:  # shut down by a concurrent close
             raise HalError("the simulated world is closed") from None
 
+    def render_server(self) -> RenderServer:
+        """The world's render process (``hal.sim.renderer: process``), started on first use;
+        every camera's view lives in it and frames are drawn in the order they were exposed."""
+        from hw.sim.render_process import RenderServer
+
+        with self._render_server_lock:
+            self._check_open()
+            if self._render_server is None or not self._render_server.alive:
+                if self._render_server is not None:
+                    self._render_server.close()
+                self._render_server = RenderServer(self)
+            return self._render_server
+
     def gl_adopt(self, view: GLView) -> GLView:
         """Register a view made on the GL thread: the world frees it if it closes first."""
         self._gl_views = [v for v in self._gl_views if not v.closed] + [view]
@@ -617,13 +636,13 @@ class SimWorld:
         return cfg
 
     def _render_job(self, role: str, segmentation: bool) -> Any:
-        from hw.sim.camera import _FrameRenderer
+        from hw.sim.camera import make_renderer
 
         r = self._renderers.get(role)
         if r is None:
             cfg = self._camera_config(role)
             cam_id = int(mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, role))
-            r = self._renderers[role] = _FrameRenderer(self, cam_id, cfg.width, cfg.height)
+            r = self._renderers[role] = make_renderer(self, cam_id, cfg.width, cfg.height)
         with self.lock:
             r.snapshot()
         if segmentation:

@@ -150,7 +150,7 @@ def test_depth_noise_holes_and_dropped_frames() -> None:
 
 
 def test_every_camera_draws_on_the_worlds_one_gl_thread_in_exposure_order() -> None:
-    hal, world, clock = build()
+    hal, world, clock = build(hal_config(sim={"renderer": "thread"}))
     order: list[tuple[str, str]] = []
 
     async def main() -> None:
@@ -183,17 +183,19 @@ def test_every_camera_draws_on_the_worlds_one_gl_thread_in_exposure_order() -> N
     assert len({thread for _, thread in order}) == 1 and order[0][1].startswith("sim-gl")
 
 
-def test_a_world_closed_before_its_cameras_frees_their_views() -> None:
-    hal, world, clock = build()
+@pytest.mark.parametrize("renderer", ["thread", "process"])
+def test_a_world_closed_before_its_cameras_is_no_error_when_they_close(renderer: str) -> None:
+    hal, world, clock = build(hal_config(sim={"renderer": renderer}))
 
     async def main() -> None:
         cam = hal.cameras["wrist"]
         await cam.open()
         clock.advance(0.05)
         await cam.read(2.0)
-        view = cam._renderer.view  # type: ignore[attr-defined]
+        view = getattr(cam._renderer, "view", None)  # type: ignore[attr-defined]
         world.close()
-        assert view.closed
-        await cam.close()  # no error: the view went with the world
+        if view is not None:  # the thread renderer's GL view went with the world
+            assert view.closed
+        await cam.close()
 
     run(main())

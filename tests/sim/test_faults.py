@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 
 import numpy as np
 import pytest
 
 from hw.errors import HalConfigError, HalConnectionError, HalTimeoutError, ProtectiveStopError
+from hw.sim.faults import DeviceWorker, FaultBoard
 from hw.types import SafetyMode
 
 from ._support import Guard, build, hal_config, run
@@ -200,3 +202,27 @@ def test_unknown_fault_is_refused() -> None:
     with pytest.raises(HalConfigError):
         world.inject("device_hang", "toaster")
     world.close()
+
+
+def test_lockstep_calls_run_inline_unless_a_hang_is_armed_or_a_call_is_queued() -> None:
+    """A lockstep sim worker runs a call on the caller's thread when nothing is queued ahead
+    of it and no hang is armed; otherwise the call goes to its thread (and times out there)."""
+    board = FaultBoard()
+    worker = DeviceWorker("arm", board, inline=True)
+
+    async def main() -> None:
+        me = threading.get_ident()
+        assert await worker.call(threading.get_ident, 1.0, "probe") == me
+        board.activate("device_hang", "arm", 0.0)
+        with pytest.raises(HalTimeoutError):
+            await worker.call(threading.get_ident, 0.2, "probe")
+        board.clear()
+        # the hung call is still finishing on the thread: the next call queues behind it
+        assert await worker.call(threading.get_ident, 2.0, "probe") != me
+        assert await worker.call(threading.get_ident, 2.0, "probe") == me
+
+    try:
+        run(main())
+    finally:
+        worker.close()
+        board.close()

@@ -179,6 +179,22 @@ def test_background_work_lets_time_run_up_to_its_limit_and_holds_the_reader_due_
     assert [t for n, t in log if n == "advance"][:2] == [0.01, 0.03]
 
 
+def test_sleepers_due_together_wake_in_priority_order() -> None:
+    order: list[str] = []
+
+    async def sleeper(c: LockstepClock, name: str, priority: float) -> None:
+        with c.participant(name):
+            await c.sleep_until(0.5, priority)
+            order.append(name)
+
+    async def main() -> None:
+        c = LockstepClock()
+        await start_all(c, sleeper(c, "late", 0.05), sleeper(c, "first", -1.0), sleeper(c, "plain", 0.0))
+
+    run(main())
+    assert order == ["first", "plain", "late"]
+
+
 def test_non_participant_is_not_waited_for() -> None:
     async def main() -> None:
         c = LockstepClock()

@@ -79,6 +79,10 @@ class Phase(enum.Enum):
     FAILED = "failed"
 
 
+# the phases whose step reads the global depth (a step that changes phase reads nothing more)
+_READS_GLOBAL = frozenset({Phase.LOCATE, Phase.SQUEEZE, Phase.TEST_LIFT})
+
+
 @dataclass(frozen=True, slots=True)
 class GraspParams:
     dt: float = 0.05
@@ -194,11 +198,16 @@ def roi_points(view: CameraView, lo: FloatArray, hi: FloatArray) -> FloatArray:
 class ScriptedGrasp:
     name = "scripted-grasp"
     inline = True
-    camera_roles = ("global",)  # it finds the object (or brush, or bottle) in the global depth
 
     def __init__(self, params: GraspParams) -> None:
         self.p = params
         self.reset(0)
+
+    @property
+    def camera_roles(self) -> tuple[str, ...]:
+        """The views the next prediction reads: the global depth while it looks for the object
+        or checks its base on the table, none otherwise."""
+        return ("global",) if self.phase in _READS_GLOBAL else ()
 
     def reset(self, seed: int) -> None:
         self.phase = Phase.LOCATE

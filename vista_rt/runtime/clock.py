@@ -29,7 +29,7 @@ class Clock(Protocol):
 
     def now(self) -> float: ...
 
-    async def sleep_until(self, t: float) -> None: ...
+    async def sleep_until(self, t: float, priority: float = 0.0) -> None: ...
 
     def participant(self, name: str) -> AbstractContextManager[None]: ...
 
@@ -46,7 +46,8 @@ class RealClock:
     def now(self) -> float:
         return time.monotonic()
 
-    async def sleep_until(self, t: float) -> None:
+    async def sleep_until(self, t: float, priority: float = 0.0) -> None:
+        """``priority`` orders lockstep wake-ups at equal deadlines; real time ignores it."""
         delay = t - time.monotonic()
         if delay > 0:
             await asyncio.sleep(delay)
@@ -74,8 +75,8 @@ class LockstepClock:
         self._advance: Callable[[float], None] | None = None
         self._participants: dict[asyncio.Task[object] | None, str] = {}
         self._order = itertools.count()
-        # (deadline, order, future, is_participant)
-        self._sleepers: list[tuple[float, int, asyncio.Future[None], bool]] = []
+        # (deadline, priority, order, future, is_participant)
+        self._sleepers: list[tuple[float, float, int, asyncio.Future[None], bool]] = []
         # participants doing work that may overlap virtual time, each with the latest time
         # that work may take: task -> until
         self._background: dict[asyncio.Task[object] | None, float] = {}
@@ -130,13 +131,15 @@ class LockstepClock:
             del self._background[task]
             asyncio.get_running_loop().call_soon(self._maybe_advance)
 
-    async def sleep_until(self, t: float) -> None:
+    async def sleep_until(self, t: float, priority: float = 0.0) -> None:
+        """Wake at virtual time ``t``; sleepers due at the same time wake in ``priority``
+        order (lower first), then in the order they went to sleep."""
         if t <= self._now:
             await asyncio.sleep(0)
             return
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         is_participant = asyncio.current_task() in self._participants
-        heapq.heappush(self._sleepers, (float(t), next(self._order), fut, is_participant))
+        heapq.heappush(self._sleepers, (float(t), float(priority), next(self._order), fut, is_participant))
         try:
             # Decide after the tasks already queued on the loop (tasks created together with
             # this one) have run their first step and registered as participants.
@@ -148,12 +151,12 @@ class LockstepClock:
             self._purge_cancelled()
 
     def _purge_cancelled(self) -> None:
-        if any(s[2].cancelled() for s in self._sleepers):
-            self._sleepers = [s for s in self._sleepers if not s[2].cancelled()]
+        if any(s[3].cancelled() for s in self._sleepers):
+            self._sleepers = [s for s in self._sleepers if not s[3].cancelled()]
             heapq.heapify(self._sleepers)
 
     def _live_waiters(self) -> int:
-        return sum(1 for s in self._sleepers if s[3] and not s[2].done())
+        return sum(1 for s in self._sleepers if s[4] and not s[3].done())
 
     def _maybe_advance(self) -> None:
         """If all participants sleep (or work in the background), jump to the earliest deadline
@@ -173,7 +176,7 @@ class LockstepClock:
         woke = False
         # A sleeper due at the background limit waits for that work: it may read its result.
         while self._sleepers and self._sleepers[0][0] <= self._now and self._sleepers[0][0] < limit:
-            fut = heapq.heappop(self._sleepers)[2]
+            fut = heapq.heappop(self._sleepers)[3]
             if not fut.done():
                 fut.set_result(None)
                 woke = True

@@ -31,7 +31,9 @@ class PeriodicTask:
         clock: Clock,
         stats: SampleSink | None = None,
         phase: float = 0.0,
+        priority: float = 0.0,
     ) -> None:
+        """``priority`` orders tasks due at the same instant in lockstep (lower first)."""
         if not period > 0:
             raise ValueError(f"periodic task {name!r}: period must be > 0, got {period}")
         self.name = name
@@ -40,6 +42,7 @@ class PeriodicTask:
         self.clock = clock
         self.stats = stats
         self.phase = float(phase)
+        self.priority = float(priority)
         self.ticks = 0
         self.skipped = 0
         self.overruns = 0
@@ -65,7 +68,7 @@ class PeriodicTask:
         k = 0
         while not self._stopped:
             deadline = start + k * self.period
-            await clock.sleep_until(deadline)
+            await clock.sleep_until(deadline, self.priority)
             if self.stopped:
                 break
             woke = clock.now()

@@ -48,6 +48,8 @@ log = structlog.get_logger(__name__)
 T = TypeVar("T")
 
 LOCKSTEP_WALL_TIMEOUT_S = 2.0
+# lockstep: a frame nobody reads within its tick is published just before the next exposure
+_NEXT_FRAME = 0.999
 # wall-clock bound on one lockstep inference (virtual time holds meanwhile; only a hang reaches it)
 LOCKSTEP_INFERENCE_TIMEOUT_S = 30.0
 GRIPPER_DEADBAND = 1e-4  # m: smaller increments send no command (the device keeps its goal)
@@ -290,7 +292,7 @@ class Episode:
         """Vision perception reads the wrist frames; the oracle reads the simulator."""
         return self.perception.name != "oracle"
 
-    def _frame_needed_after(self, role: str, cam: Camera) -> float:
+    def _frame_needed_after(self, role: str) -> float:
         """How long after its exposure a frame is first read: by vision perception (the wrist
         view), by the policy (the views it reads), or else by nobody before the next frame."""
         phases = self.cfg.runtime.phases
@@ -299,19 +301,23 @@ class Episode:
         roles = policy_camera_roles(self.policy)
         if roles is None or role in roles:
             return phases.policy
-        return 1.0 / cam.rate_hz
+        return self.period * _NEXT_FRAME
 
     def _camera_tick_fn(self, role: str, cam: Camera) -> Callable[[int], Awaitable[None]]:
         ring = self.rings.cameras[role]
 
         async def tick(_: int) -> None:
             t0 = time.perf_counter()
-            # In lockstep the simulated camera exposes now and renders while physics runs on;
-            # the frame must be in its ring by the time its first reader runs.
-            with self.clock.background(until=self.clock.now() + self._frame_needed_after(role, cam)):
+            # In lockstep the simulated camera exposes now and renders while physics runs on.
+            # The frame enters its ring at a fixed virtual time, by the time its first reader
+            # runs: whether it was drawn early or late, every run sees the same frames.
+            publish = self.clock.now() + self._frame_needed_after(role)
+            with self.clock.background(until=publish):
                 frame = await self._read_frame(role, cam)
             if frame is None:
                 return
+            if self.clock.lockstep:
+                await self.clock.sleep_until(publish, priority=-1.0)  # before the readers due then
             if self.frame_filter is not None:
                 frame = self.frame_filter.apply(role, frame)
             t_cap = self.latency.correct_capture_time(role, frame.t_host)
@@ -851,6 +857,8 @@ class Episode:
                     self._camera_tick_fn(role, cam),
                     self.clock,
                     lat.stage(f"lateness.camera.{role}"),
+                    # exposed (and so drawn) in the order their frames are needed
+                    priority=self._frame_needed_after(role),
                 )
                 for role, cam in self.hal.cameras.items()
             ],
