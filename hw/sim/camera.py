@@ -25,6 +25,7 @@ import concurrent.futures
 import math
 import os
 import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Self
 
@@ -405,7 +406,13 @@ class SimCamera(Camera):
         # (mjv_updateScene needs no GL context), then render on the GL thread. Virtual time
         # may move on while the frame renders, as a real camera's readout takes time.
         if self._rendering:
-            raise HalTimeoutError("the previous frame is still rendering", device=self.name)
+            # the reader of the previous frame gave up on it (an episode ended while it was
+            # drawn): it finishes within the render time; virtual time holds meanwhile
+            deadline = time.monotonic() + timeout
+            while self._rendering:
+                if time.monotonic() > deadline:
+                    raise HalTimeoutError("the previous frame is still rendering", device=self.name)
+                await asyncio.sleep(0.0005)
         with w.lock:
             snap = self._r().snapshot()
         self._rendering = True

@@ -1,29 +1,30 @@
-"""A sim camera's GL rendering in a child process.
+"""The sim cameras' GL rendering in a child process (one per world).
 
 Rendering on CPU (llvmpipe) costs a few milliseconds per frame, most of it in C calls that
 release the GIL; but every return from such a call has to take the GIL back, and with the
 physics and the event loop busy on the main thread each return waits for the interpreter's
-switch interval (the same holds the other way round for every ``mj_step``). A
-:class:`ProcessRenderer` moves the GL context, the scene and the pixel conversion into a child
-process holding a copy of the model:
+switch interval (the same holds the other way round for every ``mj_step``). The world's
+:class:`RenderServer` is a child process holding a copy of the model, in which every camera
+has its view (GL context and scene); a :class:`ProcessRenderer` is one camera's handle on it:
 
 * ``snapshot`` (world lock held) copies the state a scene is drawn from (body, geom, site,
   camera and light poses, tendon paths, and the model fields a run or a tool may change:
-  colours, sizes, materials, lights, the headlight) into a shared memory block, takes the
-  bytes of every texture whose version changed (ink on the calligraphy paper), and sends the
-  render request at once, so the child draws while the simulation goes on;
+  colours, sizes, materials, lights, the headlight) into the view's shared memory block, takes
+  the bytes of every texture whose version changed (ink on the calligraphy paper), and sends
+  the request at once, so the child draws while the simulation goes on;
 * ``render`` waits for the reply (the wait releases the GIL) and copies colour and metric
   depth out of the block; ``segmentation`` asks for geom ids the same way. The child copies
-  the state into its own MjData and MjModel, uploads the textures, builds the scene, renders
-  and converts.
+  the state into its MjData and MjModel, uploads the textures, builds the scene, renders and
+  converts, one request after another in the order they were sent (the order of exposure).
 
 The child is a fresh interpreter (``python -m hw.sim.render_process``, talking over a socket
 pair) rather than a ``multiprocessing`` child, so it never re-imports the user's main script.
 Frames are bit-identical to those of the in-process renderer (``hal.sim.renderer: thread``);
 ``tests/sim/test_render_process.py`` checks that on every task scene. A child that does not
 answer within the timeout is killed and the call raises :class:`hw.errors.HalTimeoutError`;
-a child that died raises :class:`hw.errors.HalConnectionError`. The child exits when its
-socket closes, so it never outlives the process that started it.
+a child that died raises :class:`hw.errors.HalConnectionError` (the next camera to open
+starts a new one). The child exits when its socket closes, so it never outlives the process
+that started it.
 """
 
 from __future__ import annotations

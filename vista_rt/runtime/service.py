@@ -306,12 +306,13 @@ class Episode:
     def _camera_tick_fn(self, role: str, cam: Camera) -> Callable[[int], Awaitable[None]]:
         ring = self.rings.cameras[role]
 
-        async def tick(_: int) -> None:
+        async def tick(k: int) -> None:
             t0 = time.perf_counter()
             # In lockstep the simulated camera exposes now and renders while physics runs on.
             # The frame enters its ring at a fixed virtual time, by the time its first reader
-            # runs: whether it was drawn early or late, every run sees the same frames.
-            publish = self.clock.now() + self._frame_needed_after(role)
+            # runs: whether it was drawn early or late, every run sees the same frames. An
+            # episode's first frame is published at once: nothing older is there to stand in.
+            publish = self.clock.now() + (self._frame_needed_after(role) if k > 0 else 0.0)
             with self.clock.background(until=publish):
                 frame = await self._read_frame(role, cam)
             if frame is None:
