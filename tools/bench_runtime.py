@@ -217,6 +217,7 @@ def sim_costs(n: int = 200) -> list[str]:
         steps.append(time.perf_counter() - t0)
     out = [row(f"physics step ({dt * 1e3:.0f} ms)", np.array(steps))]
     for role in hal.cameras:
+        world.render(role)  # warm-up: starts the render process and compiles the shaders
         times = []
         for _ in range(50):
             t0 = time.perf_counter()
