@@ -215,7 +215,10 @@ class VisionPerception:
         x[0, :3] = rgb.transpose(2, 0, 1) * np.float32(1.0 / 255.0)
         x[0, 3] = np.clip(d, 0.0, DEPTH_RANGE_M) * np.float32(1.0 / DEPTH_RANGE_M)
         with torch.inference_mode():
-            labels = self.model(torch.from_numpy(x))[0].argmax(0).numpy().astype(np.uint8)
+            logits = self.model(torch.from_numpy(x))[0].numpy()
+        # numpy's argmax over the class axis: torch's reduces over the outer dimension ~20x
+        # slower (5 ms of a 9 ms frame at 2 threads); same result, ties go to the lower class
+        labels: np.ndarray = np.argmax(logits, axis=0).astype(np.uint8)
         return labels, d
 
     def _grid(self, full_hw: tuple[int, int]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
