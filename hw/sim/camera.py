@@ -27,7 +27,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Self
+from typing import TYPE_CHECKING, Any, Self
 
 import mujoco
 import numpy as np
@@ -80,14 +80,14 @@ class _FrameRenderer:
         self.width, self.height = width, height
         self.view: GLView = world.gl_call(lambda: world.gl_adopt(GLView(world.model, cam_id, width, height)))
         self.tex_versions: dict[int, int] = {}
-        self._pending: concurrent.futures.Future[tuple[UInt8Array, Float32Array]] | None = None
+        self._in_flight: concurrent.futures.Future[Any] | None = None  # the frame being drawn
 
     def snapshot(self) -> _Snapshot:
         """Copy the world into the scene (call with world.lock held) and queue its frame."""
         self._settle()  # the queued frame reads the scene: let it finish first
         w = self.world
         self.view.update_scene(w.model, w.data)
-        self._pending = w.gl_submit(self._draw)
+        self._in_flight = w.gl_submit(self._draw)
         return _Snapshot(t_device=w.time, t_host=w.clock.now())
 
     def _draw(self) -> tuple[UInt8Array, Float32Array]:  # GL thread
@@ -98,16 +98,18 @@ class _FrameRenderer:
         return self.view.render()
 
     def _settle(self) -> None:
-        pending, self._pending = self._pending, None
-        if pending is not None:
-            concurrent.futures.wait([pending], timeout=_GL_TIMEOUT_S)
+        """Wait out a frame nobody will read (errors surface on the next request)."""
+        fut, self._in_flight = self._in_flight, None
+        if fut is not None:
+            concurrent.futures.wait([fut], timeout=_GL_TIMEOUT_S)
 
     def render(self) -> tuple[UInt8Array, Float32Array]:
-        pending, self._pending = self._pending, None
-        if pending is None:
-            pending = self.world.gl_submit(self._draw)
+        fut, self._in_flight = self._in_flight, None
+        if fut is None:
+            fut = self.world.gl_submit(self._draw)
         try:
-            return pending.result(_GL_TIMEOUT_S)
+            out: tuple[UInt8Array, Float32Array] = fut.result(_GL_TIMEOUT_S)
+            return out
         except concurrent.futures.TimeoutError:
             raise HalTimeoutError(f"the GL thread did not render within {_GL_TIMEOUT_S:.0f} s") from None
 

@@ -416,7 +416,7 @@ class ProcessRenderer(_FrameRenderer):
         self._state = _slot_views(self._buf, slots)
         self._rgb, self._depth, self._seg = _image_views(self._buf, image_off, width, height)
         self._textures: list[tuple[int, int, bytes]] = []
-        self._in_flight: concurrent.futures.Future[None] | None = None  # the frame being drawn
+        self._in_flight = None
         self.vid = next(_VIEW_IDS)
         try:
             self.server.call("add", self.vid, (cam_id, width, height, self._path, slots, image_off))
@@ -464,12 +464,6 @@ class ProcessRenderer(_FrameRenderer):
         except HalConnectionError:
             self._textures = textures + self._textures
             raise
-
-    def _settle(self) -> None:
-        """Wait out a frame nobody will read (errors surface on the next request)."""
-        fut, self._in_flight = self._in_flight, None
-        if fut is not None:
-            concurrent.futures.wait([fut], timeout=_CALL_TIMEOUT_S)
 
     def render(self) -> tuple[UInt8Array, Float32Array]:
         fut, self._in_flight = self._in_flight, None
