@@ -318,7 +318,9 @@ class Episode:
             if frame is None:
                 return
             if self.clock.lockstep:
+                waited = time.perf_counter()
                 await self.clock.sleep_until(publish, priority=-1.0)  # before the readers due then
+                t0 += time.perf_counter() - waited  # the stage is the read and the write, not the wait
             if self.frame_filter is not None:
                 frame = self.frame_filter.apply(role, frame)
             t_cap = self.latency.correct_capture_time(role, frame.t_host)
