@@ -362,7 +362,7 @@ class SimCamera(Camera):
                 try:
                     frame = self._capture()
                 except HalError as exc:
-                    if not w.closed:
+                    if not w.closing:
                         raise
                     # the world went away before this camera was closed: nothing to draw
                     log.debug("sim camera frame skipped: the world closed", camera=self.name, error=str(exc))

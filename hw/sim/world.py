@@ -140,6 +140,7 @@ class SimWorld:
         self._texture_versions: dict[int, int] = {}
         self._users: set[int] = set()
         self._closed = False
+        self._closing = False
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._t0_host = clock.now()
@@ -332,6 +333,11 @@ class SimWorld:
     def closed(self) -> bool:
         return self._closed
 
+    @property
+    def closing(self) -> bool:
+        """Closed, or being closed (its render process and GL thread may already be gone)."""
+        return self._closing or self._closed
+
     def acquire(self, device: object) -> None:
         """A device opened on this world (real time: the physics thread starts)."""
         self._check_open()
@@ -349,6 +355,7 @@ class SimWorld:
     def close(self) -> None:
         if self._closed:
             return
+        self._closing = True
         self.stop()
         if self._render_worker is not None:
             self._render_worker.close()
