@@ -404,9 +404,10 @@ class SimCamera(Camera):
         worker = self._worker
         if worker is None:
             raise DeviceClosedError("camera is not open", device=self.name)
-        # The exposure happens now: copy the scene at this sim time on the calling thread
-        # (mjv_updateScene needs no GL context), then render on the GL thread. Virtual time
-        # may move on while the frame renders, as a real camera's readout takes time.
+        # The exposure happens now: the renderer's snapshot copies the state at this sim time
+        # on the calling thread and queues the frame (render process or GL thread); this
+        # camera's worker collects it. Virtual time may move on while the frame renders, as a
+        # real camera's readout takes time.
         if self._rendering:
             # the reader of the previous frame gave up on it (an episode ended while it was
             # drawn): it finishes within the render time; virtual time holds meanwhile

@@ -469,44 +469,73 @@ class SimWorld:
 
     def _contact_select(self, detail: bool) -> _ContactRows | None:
         """:meth:`_contact_rows`, plus with ``detail`` the gripper geom, the other geom and the
-        normal force of each row (the per-step force sum does without them)."""
+        normal force of each row."""
+        idx, forces, normals = self._gripper_contact_forces()
+        if not idx:
+            return None
         d = self.data
         n = int(d.ncon)
-        if n == 0:
-            return None
         con = d.contact
-        geoms = np.asarray(con.geom).reshape(n, 2)
+        sel = np.array(idx)
+        f_on_gripper = np.array(forces)
+        geoms = np.asarray(con.geom).reshape(n, 2)[sel]
+        on2 = self.geom_group[geoms[:, 1]] > 0
         grp = self.geom_group[geoms]
-        g1, g2 = grp[:, 0] > 0, grp[:, 1] > 0
-        sel = g1 != g2
-        if not sel.any():
-            return None
-        adr = np.asarray(con.efc_address).reshape(n)
-        sel &= adr >= 0
-        if not sel.any():
-            return None
-        adr = adr[sel]
-        dim = np.asarray(con.dim).reshape(n)[sel]
-        efc = d.efc_force
-        f_local = np.zeros((adr.shape[0], 3))
-        f_local[:, 0] = efc[adr]
-        tang = dim >= 3
-        if tang.any():
-            f_local[tang, 1] = efc[adr[tang] + 1]
-            f_local[tang, 2] = efc[adr[tang] + 2]
-        frame = np.asarray(con.frame).reshape(n, 3, 3)[sel]
-        f_world = np.einsum("nk,nkj->nj", f_local, frame)  # force on geom2 from geom1
-        sign = np.where(g2[sel], 1.0, -1.0)
-        f_on_gripper = f_world * sign[:, None]
+        group = np.where(on2, grp[:, 1], grp[:, 0])
         pos = np.asarray(con.pos).reshape(n, 3)[sel]
-        on2 = g2[sel]
-        group = np.where(on2, grp[sel, 1], grp[sel, 0])
         if not detail:
             return f_on_gripper, pos, group, None, None, None
-        gs = geoms[sel]
-        own = np.where(on2, gs[:, 1], gs[:, 0]).astype(np.int32)
-        other = np.where(on2, gs[:, 0], gs[:, 1]).astype(np.int32)
-        return f_on_gripper, pos, group, own, other, np.maximum(f_local[:, 0], 0.0)
+        own = np.where(on2, geoms[:, 1], geoms[:, 0]).astype(np.int32)
+        other = np.where(on2, geoms[:, 0], geoms[:, 1]).astype(np.int32)
+        return f_on_gripper, pos, group, own, other, np.maximum(np.array(normals), 0.0)
+
+    def _gripper_contact_forces(self) -> tuple[list[int], list[tuple[float, float, float]], list[float]]:
+        """Each contact between a gripper geom and a non-gripper geom: its index, the force ON
+        the gripper (world frame) and the signed normal force from the solver. A plain loop:
+        it runs at every physics step over a handful of contacts, where it beats a dozen small
+        numpy calls several times over."""
+        d = self.data
+        n = int(d.ncon)
+        idx: list[int] = []
+        forces: list[tuple[float, float, float]] = []
+        normals: list[float] = []
+        if n == 0:
+            return idx, forces, normals
+        con = d.contact
+        group = self._geom_group_list
+        geoms = con.geom.tolist()
+        adrs = con.efc_address.tolist()
+        dims = con.dim.tolist()
+        efc = d.efc_force
+        frames: list[list[float]] | None = None
+        for i in range(n):
+            g1, g2 = geoms[i]
+            on1, on2 = group[g1] > 0, group[g2] > 0
+            adr = adrs[i]
+            if on1 == on2 or adr < 0:
+                continue
+            if frames is None:
+                frames = con.frame.tolist()
+            # force on geom2 from geom1 in the contact frame (normal, tangents: elliptic cones),
+            # turned to the gripper side
+            s = 1.0 if on2 else -1.0
+            f_n = float(efc[adr])
+            fn = f_n * s
+            ft1 = ft2 = 0.0
+            if dims[i] >= 3:
+                ft1 = float(efc[adr + 1]) * s
+                ft2 = float(efc[adr + 2]) * s
+            r = frames[i]
+            idx.append(i)
+            normals.append(f_n)
+            forces.append(
+                (
+                    fn * r[0] + ft1 * r[3] + ft2 * r[6],
+                    fn * r[1] + ft1 * r[4] + ft2 * r[7],
+                    fn * r[2] + ft1 * r[5] + ft2 * r[8],
+                )
+            )
+        return idx, forces, normals
 
     def gripper_contacts(self) -> GripperContacts:
         """Every contact between a gripper geom and a non-gripper geom now (world frame): the
@@ -524,41 +553,12 @@ class SimWorld:
         )
 
     def _contact_total(self) -> FloatArray:
-        """The net contact force ON the gripper (world frame): the sum of
-        :meth:`_contact_rows`' forces. It runs at every physics step over a handful of
-        contacts, where a plain loop beats a dozen small numpy calls several times over."""
-        d = self.data
-        n = int(d.ncon)
-        if n == 0:
-            return np.zeros(3)
-        con = d.contact
-        group = self._geom_group_list
-        geoms = con.geom.tolist()
-        adrs = con.efc_address.tolist()
-        dims = con.dim.tolist()
-        efc = d.efc_force
-        frames: list[list[float]] | None = None
+        """The net contact force ON the gripper (world frame), at every physics step."""
         fx = fy = fz = 0.0
-        for i in range(n):
-            g1, g2 = geoms[i]
-            on1, on2 = group[g1] > 0, group[g2] > 0
-            adr = adrs[i]
-            if on1 == on2 or adr < 0:
-                continue
-            if frames is None:
-                frames = con.frame.tolist()
-            # force on geom2 from geom1 in the contact frame (normal, tangents: elliptic cones),
-            # turned to the gripper side
-            s = 1.0 if on2 else -1.0
-            fn = float(efc[adr]) * s
-            ft1 = ft2 = 0.0
-            if dims[i] >= 3:
-                ft1 = float(efc[adr + 1]) * s
-                ft2 = float(efc[adr + 2]) * s
-            r = frames[i]
-            fx += fn * r[0] + ft1 * r[3] + ft2 * r[6]
-            fy += fn * r[1] + ft1 * r[4] + ft2 * r[7]
-            fz += fn * r[2] + ft1 * r[5] + ft2 * r[8]
+        for f in self._gripper_contact_forces()[1]:
+            fx += f[0]
+            fy += f[1]
+            fz += f[2]
         return np.array([fx, fy, fz])
 
     def tcp_external_force(self) -> FloatArray:

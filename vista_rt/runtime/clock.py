@@ -21,7 +21,7 @@ import itertools
 import time
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 
 class Clock(Protocol):
@@ -65,6 +65,17 @@ class RealClock:
         yield
 
 
+class _Sleeper(NamedTuple):
+    """A task waiting in :meth:`LockstepClock.sleep_until`; tuples order the heap (``order``
+    is unique, so futures are never compared)."""
+
+    t: float
+    priority: float
+    order: int
+    fut: asyncio.Future[None]
+    participant: bool
+
+
 class LockstepClock:
     """Virtual time advanced only when every participant waits."""
 
@@ -75,8 +86,7 @@ class LockstepClock:
         self._advance: Callable[[float], None] | None = None
         self._participants: dict[asyncio.Task[object] | None, str] = {}
         self._order = itertools.count()
-        # (deadline, priority, order, future, is_participant)
-        self._sleepers: list[tuple[float, float, int, asyncio.Future[None], bool]] = []
+        self._sleepers: list[_Sleeper] = []  # a heap: deadline, then priority, then order
         # participants doing work that may overlap virtual time, each with the latest time
         # that work may take: task -> until
         self._background: dict[asyncio.Task[object] | None, float] = {}
@@ -139,7 +149,7 @@ class LockstepClock:
             return
         fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         is_participant = asyncio.current_task() in self._participants
-        heapq.heappush(self._sleepers, (float(t), float(priority), next(self._order), fut, is_participant))
+        heapq.heappush(self._sleepers, _Sleeper(float(t), float(priority), next(self._order), fut, is_participant))
         try:
             # Decide after the tasks already queued on the loop (tasks created together with
             # this one) have run their first step and registered as participants.
@@ -151,12 +161,12 @@ class LockstepClock:
             self._purge_cancelled()
 
     def _purge_cancelled(self) -> None:
-        if any(s[3].cancelled() for s in self._sleepers):
-            self._sleepers = [s for s in self._sleepers if not s[3].cancelled()]
+        if any(s.fut.cancelled() for s in self._sleepers):
+            self._sleepers = [s for s in self._sleepers if not s.fut.cancelled()]
             heapq.heapify(self._sleepers)
 
     def _live_waiters(self) -> int:
-        return sum(1 for s in self._sleepers if s[4] and not s[3].done())
+        return sum(1 for s in self._sleepers if s.participant and not s.fut.done())
 
     def _maybe_advance(self) -> None:
         """If all participants sleep (or work in the background), jump to the earliest deadline
@@ -168,15 +178,15 @@ class LockstepClock:
         if not self._sleepers and not self._background:
             return
         limit = min(self._background.values()) if self._background else float("inf")
-        t = min(self._sleepers[0][0] if self._sleepers else float("inf"), limit)
+        t = min(self._sleepers[0].t if self._sleepers else float("inf"), limit)
         if t > self._now:
             if self._advance is not None:
                 self._advance(t)
             self._now = t
         woke = False
         # A sleeper due at the background limit waits for that work: it may read its result.
-        while self._sleepers and self._sleepers[0][0] <= self._now and self._sleepers[0][0] < limit:
-            fut = heapq.heappop(self._sleepers)[3]
+        while self._sleepers and self._sleepers[0].t <= self._now and self._sleepers[0].t < limit:
+            fut = heapq.heappop(self._sleepers).fut
             if not fut.done():
                 fut.set_result(None)
                 woke = True
