@@ -70,8 +70,10 @@ def main() -> int:
             print(f"  {i + 1}/{args.frames} frames, RSS {rss_mib():.1f} MiB", flush=True)
     rss1 = rss_mib()
     p50, p99 = np.percentile(lat, [50, 99]) * 1000
-    print(f"640x480 wrist frame, {args.threads} threads, {args.frames} frames: "
-          f"latency p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {lat.max() * 1000:.2f} ms (goal p99 <= 15 ms)")
+    print(
+        f"640x480 wrist frame, {args.threads} threads, {args.frames} frames: "
+        f"latency p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {lat.max() * 1000:.2f} ms (goal p99 <= 15 ms)"
+    )
     print(f"RSS start {rss0:.1f} MiB, end {rss1:.1f} MiB (delta {rss1 - rss0:+.1f} MiB)")
     return 0
 

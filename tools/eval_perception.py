@@ -34,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from train_segnet import EVAL_SEED0, Capture, capture
 
 
-def occlude(color: np.ndarray, depth: np.ndarray, rng: np.random.Generator, frac: float) -> tuple[
-    np.ndarray, np.ndarray
-]:
+def occlude(
+    color: np.ndarray, depth: np.ndarray, rng: np.random.Generator, frac: float
+) -> tuple[np.ndarray, np.ndarray]:
     h, w = depth.shape
     ph = int(h * rng.uniform(0.45, 0.8))
     pw = min(w, int(frac * h * w / ph))
@@ -150,8 +150,10 @@ def main() -> int:
     for cond in ("clean", "occluded", "depth-holes"):
         r = run_condition(cap, cond, args.seed)
         print(f"\n== {cond} (tracker valid on {100 * r['valid_frac']:.0f}% of frames)")
-        print("VDF error mm   " + "  ".join(f"{n}: p50 {r['p50_' + n]:.3f} p95 {r['p95_' + n]:.3f}" for n in
-                                            ("dxL", "dzL", "dxR", "dzR")))
+        print(
+            "VDF error mm   "
+            + "  ".join(f"{n}: p50 {r['p50_' + n]:.3f} p95 {r['p95_' + n]:.3f}" for n in ("dxL", "dzL", "dxR", "dzR"))
+        )
         print(
             f"contact c_t>0.5: precision {r['precision']:.3f} recall {r['recall']:.3f} F1 {r['f1']:.3f} "
             f"delay {r['delay_frames']:.2f} frames | oracle F1 {r['oracle_f1']:.3f} "

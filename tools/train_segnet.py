@@ -173,6 +173,7 @@ def capture(n_episodes: int, seed0: int, split: str, every: int = 1, progress: b
                 return out
 
         original = app.make_perception
+
         def make(c: Any, h: Any, o: Any = original, r: np.random.Generator = rng, e: int = ep) -> Any:
             return _Cap(o(c, h), app.sim_world(h), h, r, e)
 
@@ -187,9 +188,9 @@ def capture(n_episodes: int, seed0: int, split: str, every: int = 1, progress: b
 
 
 # ---------------------------------------------------------------------------- augmentation
-def augment(color: np.ndarray, depth: np.ndarray, labels: np.ndarray, rng: np.random.Generator) -> tuple[
-    np.ndarray, np.ndarray, np.ndarray
-]:
+def augment(
+    color: np.ndarray, depth: np.ndarray, labels: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Network-resolution colour (h, w, 3) float [0,1], depth (h, w) m, labels (h, w)."""
     h, w = labels.shape
     c = color * rng.uniform(0.6, 1.3, 3)[None, None, :] + rng.uniform(-0.1, 0.1)

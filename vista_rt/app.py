@@ -24,6 +24,7 @@ from vista_rt.perception.oracle import OraclePerception
 from vista_rt.policy.base import Policy
 from vista_rt.policy.scripted import scripted_grasp_for
 from vista_rt.runtime.clock import Clock, LockstepClock, RealClock
+from vista_rt.runtime.heap import GC_STAGE, QuietHeap
 from vista_rt.runtime.service import Episode, EpisodeResult, EpisodeSink, Evaluator, FrameFilter
 from vista_rt.runtime.stats import StageTable
 from vista_rt.safety.guard import SafetyGuard
@@ -230,8 +231,11 @@ async def run_episodes(cfg: Config, *, on_result: Any = None, frame_filter: Fram
             if not cfg.hal.is_sim:
                 raise SetupError(f"runtime.latency_file: {line} (recalibrate with tools/calibrate_latency.py)")
             log.warning("latency.mismatch", detail=line)
+    heap = QuietHeap(summary.stats.stage(GC_STAGE))
     try:
-        async with open_hal(cfg, clock, task) as hal:
+        async with contextlib.AsyncExitStack() as heap_scope:
+            heap_scope.enter_context(heap)
+            hal = await heap_scope.enter_async_context(open_hal(cfg, clock, task))
             world = sim_world(hal)
             perception = make_perception(cfg, hal)
             policy = make_policy(cfg, hal, task)
@@ -254,6 +258,7 @@ async def run_episodes(cfg: Config, *, on_result: Any = None, frame_filter: Fram
                 watchdog.watch_device(dev.name, dev.kind)
                 dev.subscribe_faults(watchdog.on_device_fault)
             await hal.arm.set_watchdog(cfg.runtime.watchdog.arm_watchdog_hz)
+            heap.freeze()  # the devices, scene and policy just loaded: out of every full collection
             for i in range(cfg.episodes):
                 seed = cfg.seed + i
                 if world is not None:

@@ -133,7 +133,8 @@ class RealSenseCamera(Camera):
         self._child_gone = False
         self._ended = False
         self._last_seq = -1
-        self._dropped = 0
+        self._dropped = 0  # frames the device produced that the driver never received
+        self._superseded = 0  # frames in the ring replaced by a newer one before this reader came
         self._intrinsics: Intrinsics | None = None
         self._desc: dict[str, Any] = {}
         self._fps = float(cfg.fps)
@@ -166,7 +167,7 @@ class RealSenseCamera(Camera):
 
     @property
     def dropped_frames(self) -> int:
-        return self._dropped
+        return self._dropped + self._superseded
 
     @property
     def driver_pid(self) -> int | None:
@@ -358,6 +359,9 @@ class RealSenseCamera(Camera):
         entry = ring.latest()
         if entry is None:
             raise HalConnectionError(f"{self._label}: frame ring is empty after a write", device=self.name)
+        # read() returns the newest frame: any the driver put in the ring since the last read
+        # (a slow reader) never reach one, and count as dropped like the device's own losses
+        self._superseded += entry.seq - self._last_seq - 1
         self._last_seq = entry.seq
         self._dropped = int(entry["dropped"])
         self.last_receive_time = entry.t

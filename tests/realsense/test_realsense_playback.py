@@ -81,21 +81,22 @@ async def _playback(recording: Path, scene: SyntheticScene) -> None:
                 f = await cam.read(1.0)
                 frames.append((f, cam.dropped_frames))
         status = await cam.status()
-    # Non-real-time playback reads the file as fast as the pipeline takes it, and the pipeline's
-    # queue drops what a slow consumer leaves (a loaded machine): every loss, the two frames the
-    # recording skips and any the queue drops, must be counted, and nothing else.
+    # Non-real-time playback reads the file as fast as the pipeline takes it. Frames are lost in
+    # three places, and every loss must be counted, nothing else: the two frames the recording
+    # skips, any the pipeline's queue drops (the driver sees gaps in the frame numbers), and any
+    # the driver put in the ring that a newer one replaced before the reader came (a loaded
+    # machine). A drop counter sees gaps after the driver's first frame only.
     assert frames, "no frame came back from the recording"
     seen = [int(f.color[0, 0, 2]) for f, _ in frames]
     assert not set(seen) & RECORDED_SKIP, f"skipped frames {sorted(set(seen) & RECORDED_SKIP)} came back"
     assert len(seen) >= RECORDED_FRAMES // 2, f"only {len(seen)} of {RECORDED_FRAMES} frames came back"
-    assert status["frames"] == len(seen)
-    # a drop counter sees gaps between frames it received: frames lost before the first one
-    # (the pipeline starting up) cannot be counted
-    first = min(seen)
-    assert first < min(RECORDED_SKIP), f"playback began at frame {first}, after the recorded gap"
+    assert status["frames"] == frames[-1][0].seq + 1  # the driver's frames, read or replaced
+    first = seen[0] - frames[0][1]  # the driver's first frame: the first read counts those before it
+    assert 0 <= first < min(RECORDED_SKIP), f"playback began at frame {first}, after the recorded gap"
     missing = set(range(first, max(seen))) - set(seen)
-    assert status["dropped"] == len(missing)
     assert missing >= RECORDED_SKIP
+    assert frames[-1][1] == len(missing)
+    assert status["frames"] + status["dropped"] == max(seen) - first + 1
     hole_and_plane = check_alignment(frames[0][0].depth, scene)
     assert hole_and_plane > 100
     t_host = [f.t_host for f, _ in frames]
@@ -123,3 +124,27 @@ async def _real_time(recording: Path, scene: SyntheticScene) -> None:
         span = last.t_device - first.t_device
         assert elapsed > 0.7 * span, f"{span:.3f} s of recording played in {elapsed:.3f} s: not real time"
         check_alignment(last.depth, scene)
+
+
+def test_a_slow_reader_counts_the_frames_it_never_saw(recording: Path, recorded_scene: SyntheticScene) -> None:
+    asyncio.run(_slow_reader(recording, recorded_scene))
+
+
+async def _slow_reader(recording: Path, scene: SyntheticScene) -> None:
+    """At 30 fps a reader that comes every 0.1 s gets the newest frame; the ones in between count."""
+    got: list[tuple[int, int, int]] = []  # (frame, ring seq, dropped so far)
+    async with playback_camera(recording, scene, real_time=True) as cam:
+        with pytest.raises(HalConnectionError, match="ended after"):
+            while True:
+                f = await cam.read(1.0)
+                got.append((int(f.color[0, 0, 2]), f.seq, cam.dropped_frames))
+                await asyncio.sleep(0.1)
+        status = await cam.status()
+    assert len(got) >= 3
+    assert status["frames"] == got[-1][1] + 1
+    superseded = [b[1] - a[1] - 1 for a, b in itertools.pairwise(got)]
+    assert sum(superseded) > 0, "a reader three frame periods late saw every frame"
+    first = got[0][0] - got[0][2]
+    for i, (k, _seq, dropped) in enumerate(got):
+        assert dropped == k - first - i, f"frame {k}: {dropped} drops counted, {k - first - i} never read"
+    assert status["frames"] + status["dropped"] == got[-1][0] - first + 1

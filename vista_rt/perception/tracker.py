@@ -89,8 +89,10 @@ class FingerQuality:
     overlap: float  # share inside the dilated last good mask (1.0 when no memory)
 
     def passes(self, g: TrackerGates) -> bool:
-        return g.min_area <= self.area <= g.max_area and self.components <= g.max_components and (
-            self.overlap >= g.min_overlap
+        return (
+            g.min_area <= self.area <= g.max_area
+            and self.components <= g.max_components
+            and (self.overlap >= g.min_overlap)
         )
 
 
