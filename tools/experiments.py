@@ -10,8 +10,10 @@ is found on disk and skipped):
     tools/experiments.py run grasp-single ...      # train what is missing, then evaluate (vista-rt train / eval)
     tools/experiments.py report                    # tables (JSON + Markdown) and plots under results/
 
-``run`` takes ``--trials`` (episodes per configuration, default 10, the paper's count) and
-``--steps`` (optimiser steps per training run). Evaluation uses the simulator's oracle VDF, the
+``run`` takes ``--trials`` (episodes per configuration, default 10, the paper's count),
+``--steps`` and ``--lr`` (the training recipe, by default ``vista-rt train``'s: 6000 steps at
+3e-4). Checkpoints are named by recipe, and an evaluation is redone when the checkpoint it was
+made with is not the one the recipe names. Evaluation uses the simulator's oracle VDF, the
 perception the datasets were recorded with, so that a comparison isolates the policy.
 ``report`` also computes the VDF dispersion during contact per method (from the evaluation
 recordings' perception streams) and the feature cosine-similarity analysis (from the trained
@@ -34,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from vista_rt.learning.train_cli import DEFAULT_LR, DEFAULT_STEPS
 from vista_rt.policy.variants import get_variant
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -217,9 +220,22 @@ def _run(cmd: list[str], log_path: Path) -> None:
         raise SystemExit(f"command failed (exit {rc}); see {log_path}")
 
 
-def checkpoint_dir(out: Path, exp: Experiment, tr: Train, steps: int) -> Path:
-    # checkpoints are shared between experiments that train the same thing the same way
-    slug = f"{DATASETS[tr.dataset].task}-{tr.dataset}-{tr.variant}-d{tr.demos}-s{steps}"
+@dataclass(frozen=True)
+class Recipe:
+    """How every policy of a run is trained."""
+
+    steps: int = DEFAULT_STEPS
+    lr: float = DEFAULT_LR
+    seed: int = 0
+    threads: int = 2
+
+
+def checkpoint_dir(out: Path, exp: Experiment, tr: Train, recipe: Recipe) -> Path:
+    # checkpoints are shared between experiments that train the same thing the same way; the
+    # learning rate is in the name unless it is the first recipe's 1e-4 (those names predate it)
+    slug = f"{DATASETS[tr.dataset].task}-{tr.dataset}-{tr.variant}-d{tr.demos}-s{recipe.steps}"
+    if recipe.lr != 1e-4:
+        slug += f"-lr{recipe.lr:g}"
     return out / "checkpoints" / slug
 
 
@@ -227,8 +243,9 @@ def eval_name(tr: Train, test: Test) -> str:
     return f"{tr.label.replace('@', '-at-')}--{test.name}"
 
 
-def train(exp: Experiment, tr: Train, out: Path, data: Path, steps: int, seed: int, threads: int = 2) -> Path:
-    ckpt = checkpoint_dir(out, exp, tr, steps)
+def train(exp: Experiment, tr: Train, out: Path, data: Path, recipe: Recipe) -> Path:
+    steps = recipe.steps
+    ckpt = checkpoint_dir(out, exp, tr, recipe)
     if any(ckpt.glob("*.json")) and any(ckpt.glob("*.safetensors")):
         meta = json.loads(next(p for p in ckpt.glob("*.json")).read_text())
         if int(meta.get("train", {}).get("step", meta.get("step", steps))) >= steps or meta.get("complete", True):
@@ -238,8 +255,8 @@ def train(exp: Experiment, tr: Train, out: Path, data: Path, steps: int, seed: i
         raise SystemExit(f"dataset {ds} is missing: run `tools/experiments.py datasets --data {data}` first")
     cmd = [
         *VISTA_RT, "train", "--task", DATASETS[tr.dataset].task, "--variant", tr.variant, "--dataset", str(ds),
-        "--demos", str(tr.demos), "--seed", str(seed), "--steps", str(steps), "--out", str(ckpt),
-        "--no-progress", "--overwrite", "--threads", str(threads),
+        "--demos", str(tr.demos), "--seed", str(recipe.seed), "--steps", str(steps), "--lr", f"{recipe.lr:g}",
+        "--out", str(ckpt), "--no-progress", "--overwrite", "--threads", str(recipe.threads),
     ]  # fmt: skip
     _run(cmd, out / "logs" / f"train-{ckpt.name}.log")
     return ckpt
@@ -250,15 +267,17 @@ def evaluate(exp: Experiment, tr: Train, test: Test, ckpt: Path, out: Path, tria
     res = out / exp.key / name / "results.json"
     if res.is_file():
         done = json.loads(res.read_text())
-        if done.get("complete") and int(done.get("episodes", 0)) >= trials:
+        same = str(done.get("policy", "")).endswith(f"({ckpt.name})")
+        if done.get("complete") and int(done.get("episodes", 0)) >= trials and same:
             return res
     cmd = [
         *VISTA_RT, "--log-level", "warning", "--set", "perception.mode=oracle",
         "--set", f"policy.checkpoint={ckpt}",
     ]  # fmt: skip
     spec = get_variant(tr.variant)
-    if not spec.wrist_cloud:
-        cmd += ["--set", "hal.cameras.wrist=null"]  # not an input of this variant; halves the render cost
+    # The wrist camera stays configured for every variant, read or not: its body and bracket are
+    # part of the simulated gripper, seen in the global cloud the demonstrations were recorded
+    # with (without them vista's success on the seen objects fell from 70 % to 20 %).
     if spec.tactile:
         cmd += ["--set", "hal.cameras.tactile.backend=sim"]
     cmd += [
@@ -295,8 +314,20 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
+def _recipe_of(res: dict[str, Any]) -> str:
+    """The training recipe in a result's checkpoint name (``...-s6000-lr0.0003`` -> ``6000 @ 3e-04``)."""
+    name = str(res.get("policy", "")).rpartition("(")[2].rstrip(")")
+    steps, lr = "?", "1e-04"
+    for part in name.split("-"):
+        if part[:1] == "s" and part[1:].isdigit():
+            steps = part[1:]
+        elif part.startswith("lr"):
+            lr = f"{float(part[2:]):.0e}"
+    return f"{steps} @ {lr}"
+
+
 def experiment_table(exp: Experiment, out: Path) -> tuple[list[str], list[list[str]], dict[str, Any]]:
-    headers = ["method", "test", "n", *exp.metrics]
+    headers = ["method", "trained", "test", "n", *exp.metrics]
     rows: list[list[str]] = []
     data: dict[str, Any] = {}
     for tr in exp.trains:
@@ -306,7 +337,10 @@ def experiment_table(exp: Experiment, out: Path) -> tuple[list[str], list[list[s
                 continue
             summ = res["summary"]["all"]
             data.setdefault(tr.label, {})[test.name] = summ
-            rows.append([tr.label, test.name, str(summ.get("n", "")), *(_cell(summ.get(m)) for m in exp.metrics)])
+            rows.append(
+                [tr.label, _recipe_of(res), test.name, str(summ.get("n", ""))]
+                + [_cell(summ.get(m)) for m in exp.metrics]
+            )
     return headers, rows, data
 
 
@@ -431,7 +465,7 @@ def _contact_frames(path: Path, demos: int) -> list[tuple[int, int, str]]:
     return out
 
 
-def feature_similarity(out: Path, data: Path, steps: int) -> tuple[list[str], dict[str, Any]]:
+def feature_similarity(out: Path, data: Path, recipe: Recipe) -> tuple[list[str], dict[str, Any]]:
     """Cosine similarity of the encoders' features over six frames of a demonstration around its
     first contact (3 before, 3 after): ``vista``'s gated deformation feature and ``dp3``'s point
     cloud feature (the paper's block-diagonal analysis), plus ``vista``'s deformation feature of
@@ -452,7 +486,7 @@ def feature_similarity(out: Path, data: Path, steps: int) -> tuple[list[str], di
     names = [f"{r - k0:+d}" for r in rows]
     for label, branch in (("vista", "deformation"), ("dp3", "vision")):
         tr = next(t for t in exp.trains if t.label == label)
-        ckpt = checkpoint_dir(out, exp, tr, steps)
+        ckpt = checkpoint_dir(out, exp, tr, recipe)
         if not any(ckpt.glob("*.json")):
             continue
         model, _meta = load_checkpoint(ckpt)
@@ -497,7 +531,7 @@ def feature_similarity(out: Path, data: Path, steps: int) -> tuple[list[str], di
     return (lines, result) if result else ([], {})
 
 
-def report(out: Path, data: Path, steps: int) -> Path:
+def report(out: Path, data: Path, recipe: Recipe) -> Path:
     lines = [
         "# The paper's experiments in simulation",
         "",
@@ -522,7 +556,7 @@ def report(out: Path, data: Path, steps: int) -> Path:
         lines += exp_lines
         summary[exp.key] = {"title": exp.title, "results": table, "vdf_contact": disp, "paper": exp.paper}
         (out / exp.key / "summary.md").write_text("\n".join(exp_lines) + "\n")
-    sim_lines, sim = feature_similarity(out, data, steps)
+    sim_lines, sim = feature_similarity(out, data, recipe)
     lines += sim_lines
     summary["feature_similarity"] = sim
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
@@ -547,9 +581,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     for p in (d, r, rp):
         p.add_argument("--data", type=Path, default=ROOT / "data", help="datasets directory (default ./data)")
         p.add_argument("--out", type=Path, default=ROOT / "results", help="results directory (default ./results)")
-        p.add_argument("--steps", type=int, default=3000, help="optimiser steps per training run (default 3000)")
+        p.add_argument(
+            "--steps", type=int, default=DEFAULT_STEPS, help=f"optimiser steps per policy (default {DEFAULT_STEPS})"
+        )
+        p.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"peak learning rate (default {DEFAULT_LR:g})")
         p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     args = ap.parse_args(argv)
+    recipe = Recipe(args.steps, args.lr, args.seed, getattr(args, "threads", 2))
     if args.cmd == "datasets":
         for ds in DATASETS.values():
             if (args.data / ds.name / "meta").is_dir():
@@ -564,12 +602,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             for tr in exp.trains:
                 if args.only is not None and tr.label not in args.only:
                     continue
-                ckpt = train(exp, tr, args.out, args.data, args.steps, args.seed, args.threads)
+                ckpt = train(exp, tr, args.out, args.data, recipe)
                 for test in exp.tests:
                     evaluate(exp, tr, test, ckpt, args.out, args.trials)
-        print(f"report: {report(args.out, args.data, args.steps)}")
+        print(f"report: {report(args.out, args.data, recipe)}")
         return 0
-    print(f"report: {report(args.out, args.data, args.steps)}")
+    print(f"report: {report(args.out, args.data, recipe)}")
     return 0
 
 

@@ -27,7 +27,10 @@ if TYPE_CHECKING:
 EXIT_OK = 0
 EXIT_USAGE = 2
 TASKS = ("grasping", "cap-unscrewing", "calligraphy")
-DEFAULT_STEPS = 2000
+# 6000 steps at 3e-4 (about 25 min on 2 cores, 64 epochs of 20 grasping demonstrations): the
+# first recipe, 2000 at 1e-4, left policies without the wrist cloud 1-2 cm off in closed loop
+DEFAULT_STEPS = 6000
+DEFAULT_LR = 3e-4
 DEFAULT_BATCH = 32
 PRESETS = ("fast", "simple-dp3")  # = vista_rt.policy.model.PRESETS (tested; kept here so --help needs no torch)
 
@@ -68,7 +71,7 @@ def add_train_parser(subparsers: Any, **parser_kwargs: Any) -> argparse.Argument
     p.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available, else cpu")
     p.add_argument("--preset", choices=PRESETS, default="fast", help="model size preset (default fast)")
     p.add_argument("--color", action="store_true", help="feed the clouds' rgb to the point encoders (default xyz)")
-    p.add_argument("--lr", type=positive_float, default=1e-4, help="peak learning rate (default 1e-4)")
+    p.add_argument("--lr", type=positive_float, default=DEFAULT_LR, help=f"peak learning rate (default {DEFAULT_LR:g})")
     p.add_argument("--val-ratio", type=ratio, default=0.1, help="share of episodes held out (default 0.1)")
     p.add_argument(
         "--val-every", type=positive_int, default=250, metavar="N", help="validate + checkpoint every N steps"

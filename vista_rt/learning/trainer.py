@@ -41,6 +41,7 @@ from vista_rt.learning.checkpoint import (
 )
 from vista_rt.learning.data import Demonstrations, SequenceSampler, fit_stats, load_demonstrations, split_episodes
 from vista_rt.learning.ema import EMA
+from vista_rt.learning.train_cli import DEFAULT_LR, DEFAULT_STEPS
 from vista_rt.policy.model import ModelConfig, PolicyModel, preset_config
 from vista_rt.policy.variants import get_variant
 
@@ -62,9 +63,9 @@ class TrainConfig:
     out: Path  # checkpoint directory; files <task>-<variant>.{safetensors,json,train.safetensors}
     demos: int | None = None  # first K episodes (None: the first DEFAULT_DEMOS, or all if fewer)
     seed: int = 0
-    steps: int = 2000
+    steps: int = DEFAULT_STEPS
     batch_size: int = 32
-    lr: float = 1e-4
+    lr: float = DEFAULT_LR
     weight_decay: float = 1e-6
     warmup_steps: int | None = None  # None: min(500, steps // 10)
     ema_power: float = 0.75
