@@ -13,9 +13,11 @@ from vista_rt.policy import learned
 SHIPPED = sorted(p.name.removesuffix("-vista.json") for p in learned.CHECKPOINT_DIR.glob("*-vista.json"))
 
 
-def test_grasping_ships_a_vista_checkpoint() -> None:
-    assert "grasping" in SHIPPED
-    assert learned.shipped_checkpoint("grasping") is not None
+def test_grasping_and_calligraphy_ship_a_vista_checkpoint() -> None:
+    for task in ("grasping", "calligraphy"):
+        assert task in SHIPPED
+        assert learned.shipped_checkpoint(task) is not None
+    assert learned.shipped_checkpoint("cap-unscrewing") is None  # none trained yet: the expert runs
 
 
 @pytest.mark.parametrize("task", SHIPPED)
