@@ -1,9 +1,9 @@
 """Keep CPython's full garbage collections off the control loop.
 
-A full (generation 2) collection scans every tracked object. A control process holds millions
-of them once torch, MuJoCo, the scene and the policy are loaded, and one such pass was measured
-at 100-235 ms on the 2-core CI machine: four or five missed 20 Hz ticks. :class:`QuietHeap`
-collects once before the devices open (nothing is being controlled yet), freezes what survived
+A full (generation 2) collection scans every tracked object. A control process holds hundreds
+of thousands of them once torch, MuJoCo, the scene and the policy are loaded; a pass over 0.3-0.47
+M objects was measured at 100-400 ms on the 2-core CI machine, several missed 20 Hz ticks.
+:class:`QuietHeap` collects once before the devices open (nothing is being controlled yet), freezes what survived
 (``gc.freeze``: never scanned again), and freezes again, without a collection, once the devices
 and the policy are loaded. A collection during an episode then scans only what the episodes made.
 Every collection while it is active is timed into a latency stage, so a pause that still
