@@ -126,6 +126,7 @@ def _config(variants: list[str], episodes: int, seed: int, disturbance: str | No
     return Config.model_validate(
         {
             "recorder": {"enabled": False},
+            "policy": {"name": "expert"},  # not the shipped learned policy: these tests are about the expert
             "hal": {"cameras": {"wrist": None}},
             "runtime": {"staleness": {"camera": 1.0}, "watchdog": {"device_timeout_s": 2.0}},
             "task": {"name": "calligraphy", "variants": variants, "disturbance": disturbance},

@@ -164,9 +164,8 @@ def run_cli(argv: list[str], base: dict[str, Any] | None = None) -> tuple[int, s
 
 @pytest.mark.slow
 def test_eval_runs_seeded_episodes_and_writes_results(tmp_path: Path) -> None:
-    code, out, err = run_cli(
-        ["--task", "grasping", "--episodes", "2", "--seed", "5", "--out", str(tmp_path), "--name", "g"]
-    )
+    args = ["--task", "grasping", "--policy", "expert", "--episodes", "2", "--seed", "5"]
+    code, out, err = run_cli([*args, "--out", str(tmp_path), "--name", "g"])
     assert code == 0, err
     data = json.loads((tmp_path / "g" / "results.json").read_text())
     assert data["task"] == "grasping" and data["policy"] == "expert" and data["seed"] == 5

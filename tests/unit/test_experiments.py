@@ -54,10 +54,13 @@ def test_the_report_tabulates_eval_results(exps: ModuleType, tmp_path: Path) -> 
     d = tmp_path / exp.key / exps.eval_name(tr, test)
     d.mkdir(parents=True)
     summary = {"all": {"n": 10, "SR": 70.0, "FR": 10.0, "damage": 0.0}}
-    (d / "results.json").write_text(json.dumps({"summary": summary, "complete": True, "episodes": 10}))
-    path = exps.report(tmp_path, tmp_path / "no-data", 100)
+    ckpt = exps.checkpoint_dir(tmp_path, exp, tr, exps.Recipe(steps=100, lr=3e-4))
+    policy = f"{tr.variant} ({ckpt.name})"
+    result = {"summary": summary, "complete": True, "episodes": 10, "policy": policy}
+    (d / "results.json").write_text(json.dumps(result))
+    path = exps.report(tmp_path, tmp_path / "no-data", exps.Recipe(steps=100))
     text = path.read_text()
-    assert f"| {tr.label} | {test.name} | 10 | 70.0 | 10.0 | 0.00 |" in text
+    assert f"| {tr.label} | 100 @ 3e-04 | {test.name} | 10 | 70.0 | 10.0 | 0.00 |" in text
     assert (tmp_path / exp.key / "summary.png").stat().st_size > 0
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert saved[exp.key]["results"][tr.label][test.name]["SR"] == 70.0
