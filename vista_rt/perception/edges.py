@@ -167,14 +167,15 @@ def _densest(v: FloatArray, tol: float) -> float:
     lo = np.searchsorted(w, w - tol, side="left")
     cnt = hi - lo
     best = int(w.size - 1 - np.argmax(cnt[::-1]))  # the last (largest) of the densest
-    a, b = int(lo[best]), int(hi[best])  # the values within tol of it: w[a:b], sorted
-    n = b - a
-    return float(0.5 * (w[a + (n - 1) // 2] + w[a + n // 2]))
+    return _median_sorted(w[int(lo[best]) : int(hi[best])])  # the values within tol of it
 
 
 def _median(v: FloatArray) -> float:
     """``np.median`` for the few points of one bin, without its per-call overhead."""
-    w = np.sort(v)
+    return _median_sorted(np.sort(v))
+
+
+def _median_sorted(w: FloatArray) -> float:
     n = w.size
     return float(0.5 * (w[(n - 1) // 2] + w[n // 2]))
 
