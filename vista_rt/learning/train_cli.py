@@ -27,8 +27,8 @@ if TYPE_CHECKING:
 EXIT_OK = 0
 EXIT_USAGE = 2
 TASKS = ("grasping", "cap-unscrewing", "calligraphy")
-# 6000 steps at 3e-4 (about 25 min on 2 cores, 64 epochs of 20 grasping demonstrations): the
-# first recipe, 2000 at 1e-4, left policies without the wrist cloud 1-2 cm off in closed loop
+# 6000 steps at 3e-4: about 25 min on 2 cores, 64 epochs of 20 grasping demonstrations (the
+# shipped checkpoints' recipe). Not shown better than 2000 at 1e-4 in closed loop: see README.
 DEFAULT_STEPS = 6000
 DEFAULT_LR = 3e-4
 DEFAULT_BATCH = 32
