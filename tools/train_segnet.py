@@ -28,7 +28,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -38,6 +38,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from hw.types import EdgeGroundTruth, GripperState, RGBDFrame
 from vista_rt.perception.base import PerceptionOutput
 from vista_rt.perception.segnet import INPUT_HW
+
+if TYPE_CHECKING:
+    from vista_rt.config import Config
 
 TRAIN_SEED0 = 1000
 EVAL_SEED0 = 50_000
@@ -100,13 +103,33 @@ def randomise_scene(world: Any, rng: np.random.Generator, split: str) -> None:
             m.light_dir[lid] = d / np.linalg.norm(d)
 
 
+def capture_config(seed: int, obj: dict[str, Any]) -> Config:
+    """The configuration of one capture episode: the sim grasping task with ``obj``.
+
+    The reference is the simulator's ground truth: it drives the scripted expert and gives
+    oracle_vdf / oracle_c (the vision default would compare the engine against itself). The
+    expert is named, not ``auto``, which would pick the shipped learned policy and change the
+    frames whenever a checkpoint changes.
+    """
+    from vista_rt.config import Config
+
+    return Config.model_validate(
+        {
+            "recorder": {"enabled": False},
+            "seed": seed,
+            "hal": {"sim": {"object": obj}},
+            "perception": {"mode": "oracle"},
+            "policy": {"name": "expert"},
+        }
+    )
+
+
 def capture(n_episodes: int, seed0: int, split: str, every: int = 1, progress: bool = True) -> Capture:
     """Run ``n_episodes`` scripted grasp episodes (seeded, randomised) and keep every
     ``every``-th wrist frame with its labels and ground truth."""
     import mujoco
 
     import vista_rt.app as app
-    from vista_rt.config import Config
 
     samples: list[Sample] = []
     meta: dict[str, np.ndarray] = {}
@@ -121,16 +144,7 @@ def capture(n_episodes: int, seed0: int, split: str, every: int = 1, progress: b
             "height": float(rng.uniform(0.04, 0.08)),
             "position_noise": 0.02,
         }
-        cfg = Config.model_validate(
-            {
-                "recorder": {"enabled": False},
-                "seed": seed,
-                "hal": {"sim": {"object": obj}},
-                # the reference: simulator ground truth drives the expert and gives oracle_vdf / oracle_c
-                # (the vision default would compare the engine against itself)
-                "perception": {"mode": "oracle"},
-            }
-        )
+        cfg = capture_config(seed, obj)
 
         class _Cap:
             name = "capture"
