@@ -81,7 +81,7 @@ hal:
       position_noise: 0.0          # m, uniform noise on x and y (seeded)
     faults: []                     # injected faults, e.g. [{kind: camera_stop, target: wrist, at_s: 1.0}]
                                    #   kinds: camera_stop camera_freeze arm_disconnect arm_protective_stop
-                                   #          gripper_timeout device_hang; at_s = sim seconds after episode start
+                                   #          gripper_timeout device_hang physics_blowup; at_s = sim seconds after episode start
     realtime_factor: 1.0           # sim seconds per wall second (realtime mode only)
     renderer: process              # process: each sim camera draws in a child process (off the GIL);
                                    #   thread: on the world's one GL thread in this process

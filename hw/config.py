@@ -222,7 +222,13 @@ class SimObjectConfig(StrictModel):
 
 
 SimFaultKind = Literal[
-    "camera_stop", "camera_freeze", "arm_disconnect", "arm_protective_stop", "gripper_timeout", "device_hang"
+    "camera_stop",
+    "camera_freeze",
+    "arm_disconnect",
+    "arm_protective_stop",
+    "gripper_timeout",
+    "device_hang",
+    "physics_blowup",
 ]
 
 

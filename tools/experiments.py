@@ -188,7 +188,7 @@ EXPERIMENTS = {
             ),
             (Test("knock", "seen", "knock"),),
             "VISTA re-grasps in 4/5 trials; DP3-Wrist 0/5 (keeps lifting as if holding the object)",
-            ("SR", "regrasps"),
+            ("SR", "re-grasps"),
         ),
         Experiment(
             "robustness-calligraphy",

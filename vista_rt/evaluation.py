@@ -59,6 +59,10 @@ EXIT_HAL = 3
 _SLUG_RE = re.compile(r"[^A-Za-z0-9_.-]+")
 
 
+#: ``EpisodeResult.info`` key set (to the sim time, s) when the simulation diverged during the
+#: episode (:class:`hw.sim.world.Divergence`): its metrics describe a broken state
+SIM_DIVERGED = "sim_diverged"
+
 # --------------------------------------------------------------------------- per-episode rows
 
 
@@ -78,9 +82,17 @@ class EpisodeRow:
     info: dict[str, str] = field(default_factory=dict)
 
     @property
+    def invalid(self) -> bool:
+        """The simulation diverged during the episode (the row counts as a failure; its other
+        metrics are left out of the means)."""
+        return SIM_DIVERGED in self.info
+
+    @property
     def outcome(self) -> str:
         if self.success:
             return "success"
+        if self.invalid:
+            return "invalid (simulation diverged)"
         if self.safety in ("STOP", "PROTECTIVE_STOP"):
             return f"failure (safety {self.safety})"
         return "failure"
@@ -125,10 +137,15 @@ def _finite(v: float) -> float | None:
 
 def aggregate(specs: Sequence[MetricSpec], rows: Sequence[EpisodeRow]) -> dict[str, float]:
     """One value per metric label over ``rows``: ``rate`` -> % of episodes with a value >= 0.5
-    (values are 0/1), ``mean``, ``median``; NaN where no episode has a finite value."""
+    (values are 0/1), ``mean``, ``median``; NaN where no episode has a finite value. Invalid
+    episodes (the simulation diverged) count in the rates and are left out of the rest."""
     out: dict[str, float] = {}
     for spec in specs:
-        values = [r.metrics[spec.key] for r in rows if spec.key in r.metrics and math.isfinite(r.metrics[spec.key])]
+        values = [
+            r.metrics[spec.key]
+            for r in rows
+            if spec.key in r.metrics and math.isfinite(r.metrics[spec.key]) and not (r.invalid and spec.kind != "rate")
+        ]
         if not values:
             out[spec.label] = math.nan
         elif spec.kind == "rate":
@@ -152,13 +169,14 @@ class Summary:
     counts: dict[str, int]
     n: int
     safety_stops: int
+    invalid: int = 0  # episodes in which the simulation diverged
 
     def to_json(self) -> dict[str, Any]:
         def block(values: Mapping[str, float], n: int) -> dict[str, Any]:
             return {"n": n, **{k: _finite(v) for k, v in values.items()}}
 
         return {
-            "all": {**block(self.overall, self.n), "safety_stops": self.safety_stops},
+            "all": {**block(self.overall, self.n), "safety_stops": self.safety_stops, "invalid": self.invalid},
             "per_variant": {v: block(m, self.counts[v]) for v, m in self.per_variant.items()},
         }
 
@@ -174,6 +192,7 @@ def summarize(specs: Sequence[MetricSpec], rows: Sequence[EpisodeRow], variant_o
         counts={v: sum(1 for r in rows if r.variant == v) for v in variants},
         n=len(rows),
         safety_stops=sum(1 for r in rows if r.safety in ("STOP", "PROTECTIVE_STOP")),
+        invalid=sum(1 for r in rows if r.invalid),
     )
 
 
@@ -208,7 +227,16 @@ def format_table(summary: Summary) -> str:
     text = buf.getvalue().rstrip("\n")
     if summary.safety_stops:
         text += f"\n{summary.safety_stops} of {summary.n} episodes ended in a safety stop"
+    if summary.invalid:
+        text += f"\n{_invalid_line(summary)}"
     return text
+
+
+def _invalid_line(summary: Summary) -> str:
+    return (
+        f"{summary.invalid} of {summary.n} episodes invalid: the simulation diverged "
+        "(counted as failures, left out of the other metrics)"
+    )
 
 
 def results_table(task: Task, results: Sequence[EpisodeResult], variants: Sequence[str] = ()) -> str:
@@ -287,6 +315,8 @@ class EvalReport:
         lines += _md_table(headers, rows)
         if self.summary.safety_stops:
             lines += ["", f"{self.summary.safety_stops} of {self.summary.n} episodes ended in a safety stop."]
+        if self.summary.invalid:
+            lines += ["", _invalid_line(self.summary) + "."]
         lines += ["", "## Episodes", ""]
         ep_headers = ["#", "seed", "variant", "outcome", "reason", *(s.label for s in specs)]
         ep_rows = [

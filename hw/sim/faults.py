@@ -10,7 +10,10 @@ Faults are injected at run time with :meth:`hw.sim.world.SimWorld.inject` or sch
 * ``gripper_timeout``: every gripper call raises HalTimeoutError after the call's timeout;
 * ``device_hang`` (target: device name "arm", "gripper", "global", "wrist"; "" = "arm"): the
   next call to that device blocks its worker thread until the faults are cleared; the caller
-  awaits it with a bounded timeout and gets HalTimeoutError, the event loop never blocks.
+  awaits it with a bounded timeout and gets HalTimeoutError, the event loop never blocks;
+* ``physics_blowup``: every velocity is set far beyond MuJoCo's limit, so the next step
+  diverges and MuJoCo resets the state, as a real numerical blow-up does (the world then
+  latches a protective stop and the episode is reported invalid).
 
 Every sim device owns one :class:`DeviceWorker`; a camera's worker also owns its GL context.
 """
@@ -41,6 +44,7 @@ FAULT_KINDS: tuple[str, ...] = (
     "arm_protective_stop",
     "gripper_timeout",
     "device_hang",
+    "physics_blowup",
 )
 DEVICE_NAMES = ("arm", "gripper", "global", "wrist")
 

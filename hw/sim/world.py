@@ -101,6 +101,30 @@ class GripperContacts:
         return int(self.geom.shape[0])
 
 
+# MuJoCo's own divergence checks: when one fires inside mj_step it resets the whole state
+# (qpos0, time 0) and counts the warning; the step that caused it is lost
+_DIVERGENCE_WARNINGS = (
+    ("bad qpos", mujoco.mjtWarning.mjWARN_BADQPOS),
+    ("bad qvel", mujoco.mjtWarning.mjWARN_BADQVEL),
+    ("bad qacc", mujoco.mjtWarning.mjWARN_BADQACC),
+)
+
+
+@dataclass(frozen=True, slots=True)
+class Divergence:
+    """The physics blew up: MuJoCo found NaN, Inf or huge values and reset the state."""
+
+    time: float  # sim time of the step that diverged, s
+    warning: str  # "bad qpos" / "bad qvel" / "bad qacc"
+    dof: int  # the degree of freedom MuJoCo named
+    joint: str  # that degree of freedom's joint ("" when unnamed)
+
+    def describe(self) -> str:
+        joint = f" (joint {self.joint!r})" if self.joint else ""
+        where = f"{self.warning} at DOF {self.dof}{joint}"
+        return f"simulation diverged at t={self.time:.3f} s: {where}; MuJoCo reset the state"
+
+
 class SimWorld:
     """One MjModel/MjData, its clock coupling, ground truth and fault injection."""
 
@@ -135,6 +159,9 @@ class SimWorld:
         self.faults = FaultBoard()
         self.timestep = float(self.model.opt.timestep)
         self.step_count = 0
+        # the first divergence of this episode (None: the physics stayed finite); see _step_once
+        self.divergence: Divergence | None = None
+        self._bad_seen = 0
         self._hooks: list[StepHook] = [e.on_step for e in self.elements if e.on_step is not None]
         self._reset_listeners: list[Callable[[int | None], None]] = []
         self._texture_versions: dict[int, int] = {}
@@ -266,14 +293,40 @@ class SimWorld:
     def _step_once(self) -> None:
         self.arm_ctl.before_step()
         self.gripper_ctl.before_step()
+        t0 = float(self.data.time)
         mujoco.mj_step(self.model, self.data)
         self.step_count += 1
+        if self._bad_warnings() != self._bad_seen:
+            self._on_divergence(t0)
         self.gripper_force_norm = float(np.linalg.norm(self._contact_total()))
         self.arm_ctl.after_step()
         for kind, target in self.faults.due(self.data.time):
             self._apply_fault(kind, target)
         for hook in self._hooks:
             hook(self)
+
+    def _bad_warnings(self) -> int:
+        w = self.data.warning
+        return sum(int(w[k].number) for _, k in _DIVERGENCE_WARNINGS)
+
+    def _on_divergence(self, t0: float) -> None:
+        """MuJoCo reset the state inside the last step (a numerical blow-up: penetration, a
+        stiff contact): keep sim time continuous, record what diverged, and stop the arm with a
+        latched protective stop, as a real controller would on a state it cannot trust. The
+        episode that follows is reported as invalid (:attr:`divergence`)."""
+        self._bad_seen = self._bad_warnings()
+        self.data.time = t0 + self.timestep  # mj_resetData zeroed it
+        w = self.data.warning
+        name, dof = next(((n, int(w[k].lastinfo)) for n, k in _DIVERGENCE_WARNINGS if int(w[k].number) > 0), ("?", -1))
+        joint = ""
+        if 0 <= dof < self.model.nv:
+            joint = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_JOINT, int(self.model.dof_jntid[dof])) or ""
+        div = Divergence(time=t0, warning=name, dof=dof, joint=joint)
+        if self.divergence is None:
+            self.divergence = div
+        mujoco.mj_forward(self.model, self.data)
+        log.error("sim physics diverged", sim_time=round(t0, 4), warning=name, dof=dof, joint=joint)
+        self.arm_ctl.trip_protective_stop(div.describe())
 
     # ------------------------------------------------------------------ real time
     def start(self) -> None:
@@ -422,6 +475,8 @@ class SimWorld:
                     e.reset(self, self.rng)
             mujoco.mj_forward(m, d)
             self.gripper_force_norm = 0.0
+            self.divergence = None
+            self._bad_seen = self._bad_warnings()
             for fn in self._reset_listeners:
                 fn(seed)
         log.info("sim episode reset", sim_time=round(t, 4), seed=seed)
@@ -451,6 +506,8 @@ class SimWorld:
             self.arm_ctl.trip_protective_stop("injected fault arm_protective_stop")
         elif kind == "arm_disconnect":
             self.arm_ctl.disconnect()
+        elif kind == "physics_blowup":
+            self.data.qvel[:] = 1e12  # beyond mjMAXVAL (1e10): the next mj_step resets the state
 
     def clear_faults(self) -> None:
         """Clear every active fault: hung calls return, the arm reconnects, cameras resume.

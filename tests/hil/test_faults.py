@@ -17,6 +17,7 @@ episode time; in real time the bound adds ``device_timeout_s``.
 | policy returns NaN      | STOP            | rejects_before_stop ticks                     |
 | stage exceeds budget    | STOP            | overruns_before_stop ticks                    |
 | device call hangs       | STOP            | device_timeout_s + 1 tick (lockstep: 1 tick)  |
+| physics blow-up (sim)   | PROTECTIVE_STOP | 1 tick; the episode is reported invalid       |
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import pytest
 
 from tests.hil.harness import FaultyPolicy, Run, make_config, run
 from vista_rt.config import Config
+from vista_rt.evaluation import EpisodeRow
 from vista_rt.safety.watchdog import Level
 
 pytestmark = [pytest.mark.hil, pytest.mark.slow]
@@ -101,6 +103,25 @@ def test_arm_protective_stop(tmp_path: Path) -> None:
     cfg = fault_cfg(tmp_path, "arm_protective_stop")
     r = run(cfg)
     check_trip(r, cfg, Level.PROTECTIVE_STOP, TICK, "arm")
+
+
+def test_physics_blowup_latches_a_protective_stop_and_marks_the_episode_invalid(tmp_path: Path) -> None:
+    cfg = fault_cfg(tmp_path, "physics_blowup")
+    r = run(cfg)
+    check_trip(r, cfg, Level.PROTECTIVE_STOP, TICK, "arm")
+    res = r.result
+    assert not res.success
+    assert res.reason.startswith("invalid: simulation diverged at t="), res.reason
+    assert "bad qvel" in res.reason
+    t_div = float(res.info["sim_diverged"])
+    t0 = _episode_start(r)
+    assert t0 + AT - 1e-6 <= t_div <= t0 + AT + 0.01, (t_div, t0)
+    # sim time stayed continuous through MuJoCo's reset: the arm stream never runs backwards
+    assert r.recording is not None
+    t_arm = r.recording.episode(0).stream("arm").t
+    assert np.all(np.diff(t_arm) > 0)
+    row = EpisodeRow.from_result(res)
+    assert row.invalid and row.outcome == "invalid (simulation diverged)"
 
 
 def test_gripper_times_out(tmp_path: Path) -> None:

@@ -103,6 +103,38 @@ def test_injected_protective_stop_is_a_real_one() -> None:
     run(main())
 
 
+def test_a_physics_blowup_is_detected_time_stays_continuous_and_the_arm_stops() -> None:
+    hal, world, clock = build()
+
+    async def main() -> None:
+        arm = hal.arm
+        await arm.open()
+        try:
+            clock.advance(0.1)
+            assert world.divergence is None
+            t0 = world.time
+            world.inject("physics_blowup")
+            clock.advance(0.05)
+            div = world.divergence
+            assert div is not None and div.warning == "bad qvel" and div.time == pytest.approx(t0, abs=0.003)
+            assert 0 <= div.dof < world.model.nv
+            assert world.time >= t0 + 0.05 - 1e-9  # MuJoCo zeroed the time; the world restored it
+            assert np.all(np.isfinite(world.data.qpos))
+            st = await arm.read_state()
+            assert st.safety_mode == SafetyMode.PROTECTIVE_STOP
+            assert "simulation diverged" in world.arm_ctl.stop_reason
+            clock.advance(0.1)
+            assert world.divergence is div  # the first divergence is kept
+            world.reset(1)
+            assert world.divergence is None  # a new episode starts clean
+            clock.advance(0.1)
+            assert world.divergence is None
+        finally:
+            await arm.close()
+
+    run(main())
+
+
 def test_gripper_timeout_raises_after_the_call_timeout() -> None:
     hal, world, _ = build()
 

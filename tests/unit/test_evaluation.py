@@ -72,6 +72,31 @@ def test_aggregate_rates_means_and_missing_values() -> None:
         aggregate((MetricSpec("lift_m", "x", "sum"),), ROWS)
 
 
+def test_an_invalid_episode_counts_as_a_failure_and_stays_out_of_the_means() -> None:
+    broken = EpisodeRow(
+        index=4,
+        seed=104,
+        variant="box-2cm",
+        success=False,
+        reason="invalid: simulation diverged at t=3.100 s: bad qvel at DOF 7; MuJoCo reset the state",
+        metrics={"success": 0.0, "fall_off": 0.0, "lift_m": 2.4e5},
+        safety="PROTECTIVE_STOP",
+        sim_time_s=8.0,
+        wall_time_s=2.0,
+        info={"sim_diverged": "3.100"},
+    )
+    assert broken.invalid and not ROWS[0].invalid
+    assert broken.outcome == "invalid (simulation diverged)"
+    agg = aggregate(SPECS, [*ROWS, broken])
+    assert agg["SR"] == pytest.approx(40.0)  # 2 of 5
+    assert agg["FR"] == pytest.approx(25.0)  # a rate: 1 of 4 with a value
+    assert agg["lift"] == pytest.approx((0.08 + 0.05 + 0.09) / 3)  # the blow-up's 240 km left out
+    s = summarize(SPECS, [*ROWS, broken])
+    assert s.invalid == 1 and s.to_json()["all"]["invalid"] == 1
+    assert "1 of 5 episodes invalid: the simulation diverged" in format_table(s)
+    assert summarize(SPECS, ROWS).invalid == 0
+
+
 def test_summary_per_variant_in_the_task_order() -> None:
     s = summarize(SPECS, ROWS, ["box-2cm", "box-4cm"])
     assert list(s.per_variant) == ["box-2cm", "box-4cm"]

@@ -33,6 +33,7 @@ from hw.errors import HalConnectionError, HalError, HalTimeoutError, NotApproved
 from hw.interfaces import Camera, Hal
 from hw.types import ArmState, DeviceFault, GripperState, RGBDFrame, RobotMode, SafetyMode, Waypoint
 from vista_rt.config import Config
+from vista_rt.evaluation import SIM_DIVERGED
 from vista_rt.latency import NO_CALIBRATION, LatencyCalibration
 from vista_rt.perception.base import Perception, PerceptionOutput, TrackerStatus
 from vista_rt.policy.base import ActionChunk, CameraView, Observation, Policy, policy_camera_roles
@@ -920,6 +921,11 @@ class Episode:
         )
         if self.watchdog.level >= Level.STOP and outcome.success:
             outcome = EpisodeOutcome(False, f"safety trip: {self._end_reason}", outcome.metrics, outcome.info)
+        divergence = getattr(self.hal.extras.get("sim_world"), "divergence", None)
+        if divergence is not None:
+            # the simulator, not the policy, failed: the episode is reported as invalid
+            info = {**outcome.info, SIM_DIVERGED: f"{divergence.time:.3f}"}
+            outcome = EpisodeOutcome(False, f"invalid: {divergence.describe()}", outcome.metrics, info)
         return EpisodeResult(
             index=self.index,
             seed=self.seed,
