@@ -83,6 +83,7 @@ class Train:
     variant: str
     dataset: str
     demos: int = 20
+    preset: str = "fast"  # model size (vista-rt train --preset); "simple-dp3": the paper's reference size
 
 
 @dataclass(frozen=True)
@@ -179,6 +180,20 @@ EXPERIMENTS = {
             record=True,
         ),
         Experiment(
+            "reference",
+            "Inference size: vista at the shipped size (UNet 64/128/256, 5 DDIM steps) against the same policy at "
+            "the Simple DP3 reference size (128/256/384, 10 DDIM steps), same data and recipe",
+            "grasping",
+            (
+                Train("vista", "vista", "grasping-multi"),
+                Train("vista-simple-dp3", "vista", "grasping-multi", preset="simple-dp3"),
+            ),
+            (Test("seen", "seen"),),
+            "(not in the paper) the issue's goal: p50 <= 40 ms / p99 <= 50 ms at a success rate no lower than with "
+            "the reference setting",
+            ("SR", "FR", "damage"),
+        ),
+        Experiment(
             "robustness",
             "Robustness: knock-back re-grasp (grasping) and online platform-height change (calligraphy)",
             "grasping",
@@ -233,7 +248,8 @@ class Recipe:
 def checkpoint_dir(out: Path, exp: Experiment, tr: Train, recipe: Recipe) -> Path:
     # checkpoints are shared between experiments that train the same thing the same way; the
     # learning rate is in the name unless it is the first recipe's 1e-4 (those names predate it)
-    slug = f"{DATASETS[tr.dataset].task}-{tr.dataset}-{tr.variant}-d{tr.demos}-s{recipe.steps}"
+    size = "" if tr.preset == "fast" else f"-{tr.preset}"
+    slug = f"{DATASETS[tr.dataset].task}-{tr.dataset}-{tr.variant}{size}-d{tr.demos}-s{recipe.steps}"
     if recipe.lr != 1e-4:
         slug += f"-lr{recipe.lr:g}"
     return out / "checkpoints" / slug
@@ -257,6 +273,7 @@ def train(exp: Experiment, tr: Train, out: Path, data: Path, recipe: Recipe) -> 
         *VISTA_RT, "train", "--task", DATASETS[tr.dataset].task, "--variant", tr.variant, "--dataset", str(ds),
         "--demos", str(tr.demos), "--seed", str(recipe.seed), "--steps", str(steps), "--lr", f"{recipe.lr:g}",
         "--out", str(ckpt), "--no-progress", "--overwrite", "--threads", str(recipe.threads),
+        "--preset", tr.preset,
     ]  # fmt: skip
     _run(cmd, out / "logs" / f"train-{ckpt.name}.log")
     return ckpt
