@@ -116,12 +116,12 @@ class Divergence:
 
     time: float  # sim time of the step that diverged, s
     warning: str  # "bad qpos" / "bad qvel" / "bad qacc"
-    dof: int  # the degree of freedom MuJoCo named
-    joint: str  # that degree of freedom's joint ("" when unnamed)
+    index: int  # where MuJoCo found it: a qpos address ("bad qpos") or a degree of freedom
+    joint: str  # the joint of that index ("" when unnamed)
 
     def describe(self) -> str:
         joint = f" (joint {self.joint!r})" if self.joint else ""
-        where = f"{self.warning} at DOF {self.dof}{joint}"
+        where = f"{self.warning} at {'qpos' if self.warning == 'bad qpos' else 'DOF'} {self.index}{joint}"
         return f"simulation diverged at t={self.time:.3f} s: {where}; MuJoCo reset the state"
 
 
@@ -161,7 +161,7 @@ class SimWorld:
         self.step_count = 0
         # the first divergence of this episode (None: the physics stayed finite); see _step_once
         self.divergence: Divergence | None = None
-        self._bad_seen = 0
+        self._bad_seen: tuple[int, ...] = (0,) * len(_DIVERGENCE_WARNINGS)
         self._hooks: list[StepHook] = [e.on_step for e in self.elements if e.on_step is not None]
         self._reset_listeners: list[Callable[[int | None], None]] = []
         self._texture_versions: dict[int, int] = {}
@@ -305,27 +305,38 @@ class SimWorld:
         for hook in self._hooks:
             hook(self)
 
-    def _bad_warnings(self) -> int:
+    def _bad_warnings(self) -> tuple[int, ...]:
         w = self.data.warning
-        return sum(int(w[k].number) for _, k in _DIVERGENCE_WARNINGS)
+        return tuple(int(w[k].number) for _, k in _DIVERGENCE_WARNINGS)
+
+    def _joint_of(self, warning: str, index: int) -> str:
+        """The joint that MuJoCo's warning index falls in: a qpos address for "bad qpos", a
+        degree of freedom otherwise."""
+        m = self.model
+        if warning == "bad qpos" and 0 <= index < m.nq:
+            j = int(np.searchsorted(m.jnt_qposadr, index, side="right")) - 1
+        elif 0 <= index < m.nv:
+            j = int(m.dof_jntid[index])
+        else:
+            return ""
+        return mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or ""
 
     def _on_divergence(self, t0: float) -> None:
         """MuJoCo reset the state inside the last step (a numerical blow-up: penetration, a
         stiff contact): keep sim time continuous, record what diverged, and stop the arm with a
         latched protective stop, as a real controller would on a state it cannot trust. The
         episode that follows is reported as invalid (:attr:`divergence`)."""
-        self._bad_seen = self._bad_warnings()
+        before, now = self._bad_seen, self._bad_warnings()
+        self._bad_seen = now
         self.data.time = t0 + self.timestep  # mj_resetData zeroed it
-        w = self.data.warning
-        name, dof = next(((n, int(w[k].lastinfo)) for n, k in _DIVERGENCE_WARNINGS if int(w[k].number) > 0), ("?", -1))
-        joint = ""
-        if 0 <= dof < self.model.nv:
-            joint = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_JOINT, int(self.model.dof_jntid[dof])) or ""
-        div = Divergence(time=t0, warning=name, dof=dof, joint=joint)
+        fired = [(n, k) for (n, k), b, a in zip(_DIVERGENCE_WARNINGS, before, now, strict=True) if a > b]
+        name, kind = fired[0]
+        index = int(self.data.warning[kind].lastinfo)
+        div = Divergence(time=t0, warning=name, index=index, joint=self._joint_of(name, index))
         if self.divergence is None:
             self.divergence = div
         mujoco.mj_forward(self.model, self.data)
-        log.error("sim physics diverged", sim_time=round(t0, 4), warning=name, dof=dof, joint=joint)
+        log.error("sim physics diverged", sim_time=round(t0, 4), warning=name, index=index, joint=div.joint)
         self.arm_ctl.trip_protective_stop(div.describe())
 
     # ------------------------------------------------------------------ real time

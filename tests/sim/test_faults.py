@@ -117,7 +117,7 @@ def test_a_physics_blowup_is_detected_time_stays_continuous_and_the_arm_stops() 
             clock.advance(0.05)
             div = world.divergence
             assert div is not None and div.warning == "bad qvel" and div.time == pytest.approx(t0, abs=0.003)
-            assert 0 <= div.dof < world.model.nv
+            assert 0 <= div.index < world.model.nv and div.joint  # the first DOF over the limit, named
             assert world.time >= t0 + 0.05 - 1e-9  # MuJoCo zeroed the time; the world restored it
             assert np.all(np.isfinite(world.data.qpos))
             st = await arm.read_state()

@@ -78,7 +78,7 @@ def test_an_invalid_episode_counts_as_a_failure_and_stays_out_of_the_means() -> 
         seed=104,
         variant="box-2cm",
         success=False,
-        reason="invalid: simulation diverged at t=3.100 s: bad qvel at DOF 7; MuJoCo reset the state",
+        reason="invalid: simulation diverged at t=3.100 s: bad qvel at DOF 7 (joint 'obj'); MuJoCo reset the state",
         metrics={"success": 0.0, "fall_off": 0.0, "lift_m": 2.4e5},
         safety="PROTECTIVE_STOP",
         sim_time_s=8.0,
