@@ -340,7 +340,8 @@ def _recipe_of(res: dict[str, Any]) -> str:
             steps = part[1:]
         elif part.startswith("lr"):
             lr = f"{float(part[2:]):.0e}"
-    return f"{steps} @ {lr}"
+    size = ", simple-dp3 size" if "-simple-dp3-" in name else ""
+    return f"{steps} @ {lr}{size}"
 
 
 def experiment_table(exp: Experiment, out: Path) -> tuple[list[str], list[list[str]], dict[str, Any]]:
@@ -354,10 +355,10 @@ def experiment_table(exp: Experiment, out: Path) -> tuple[list[str], list[list[s
                 continue
             summ = res["summary"]["all"]
             data.setdefault(tr.label, {})[test.name] = summ
-            rows.append(
-                [tr.label, _recipe_of(res), test.name, str(summ.get("n", ""))]
-                + [_cell(summ.get(m)) for m in exp.metrics]
-            )
+            n = str(summ.get("n", ""))
+            if summ.get("invalid"):
+                n += f" ({summ['invalid']} invalid: the simulation diverged)"
+            rows.append([tr.label, _recipe_of(res), test.name, n] + [_cell(summ.get(m)) for m in exp.metrics])
     return headers, rows, data
 
 

@@ -24,6 +24,7 @@ import asyncio
 import concurrent.futures
 import queue
 import threading
+import typing
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -37,15 +38,7 @@ log = structlog.get_logger(__name__)
 
 T = TypeVar("T")
 
-FAULT_KINDS: tuple[str, ...] = (
-    "camera_stop",
-    "camera_freeze",
-    "arm_disconnect",
-    "arm_protective_stop",
-    "gripper_timeout",
-    "device_hang",
-    "physics_blowup",
-)
+FAULT_KINDS: tuple[str, ...] = typing.get_args(SimFaultKind)  # one list: the config's Literal
 DEVICE_NAMES = ("arm", "gripper", "global", "wrist")
 
 

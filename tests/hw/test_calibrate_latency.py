@@ -14,14 +14,12 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import importlib.util
 import os
 import re
 import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import pytest
@@ -29,26 +27,14 @@ import yaml
 
 from hw.config import HalConfig
 from hw.types import RGBDFrame
+from tests.tools_loader import load_tool
 from vista_rt.latency import LatencyCalibration, load_latency
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-REPO = Path(__file__).resolve().parents[2]
 CONTROL_PERIOD_S = 0.008
 
 
-def _load_tool() -> ModuleType:
-    name = "calibrate_latency_tool"
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, REPO / "tools" / "calibrate_latency.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod  # dataclasses resolve annotations through sys.modules
-    spec.loader.exec_module(mod)
-    return mod
-
-
-tool = _load_tool()
+tool = load_tool("calibrate_latency.py", "calibrate_latency_tool")
 
 
 def run_tool(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
@@ -247,7 +233,9 @@ def test_tool_against_the_ur3_and_dynamixel_emulators(tmp_path: Path, capsys: py
     from hw.realsense.softdev import SyntheticScene, record_bag
     from hw.ur3.emulator import EmulatorProcess as UREmulator
 
-    bag = record_bag(tmp_path / "global.bag", SyntheticScene(width=320, height=240), 45)
+    # 8 s of frames, played once in real time: the tool may start reading a few seconds late on a
+    # loaded machine (1.5 s of frames left it a single frame there)
+    bag = record_bag(tmp_path / "global.bag", SyntheticScene(width=320, height=240), 240)
     with (
         UREmulator("127.0.0.1", unlock_delay_s=0.0) as _ur,
         EmulatorProcess(DynamixelEmulator, baudrate=57600, start_ticks=1024) as dxl,

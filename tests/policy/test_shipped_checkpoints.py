@@ -13,11 +13,13 @@ from vista_rt.policy import learned
 SHIPPED = sorted(p.name.removesuffix("-vista.json") for p in learned.CHECKPOINT_DIR.glob("*-vista.json"))
 
 
-def test_grasping_and_calligraphy_ship_a_vista_checkpoint() -> None:
-    for task in ("grasping", "calligraphy"):
+def test_every_task_ships_a_vista_checkpoint() -> None:
+    for task in ("grasping", "calligraphy", "cap-unscrewing"):
         assert task in SHIPPED
         assert learned.shipped_checkpoint(task) is not None
-    assert learned.shipped_checkpoint("cap-unscrewing") is None  # none trained yet: the expert runs
+    assert learned.shipped_checkpoint("no-such-task") is None
+    # the training state (optimiser, EMA bookkeeping) stays out of the package
+    assert not list(learned.CHECKPOINT_DIR.glob("*.train.safetensors"))
 
 
 @pytest.mark.parametrize("task", SHIPPED)

@@ -126,6 +126,7 @@ def _config(variant: str, seed: int) -> Config:
             "recorder": {"enabled": False},
             "task": {"name": "cap-unscrewing", "time_limit_s": 45.0, "variants": [variant]},
             "seed": seed,
+            "policy": {"name": "expert"},  # these tests are about the expert, whatever checkpoint ships
             "hal": {"cameras": {"wrist": None}},
             "runtime": {
                 "watchdog": {"device_timeout_s": 2.0},
