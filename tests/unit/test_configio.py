@@ -89,7 +89,7 @@ def test_unknown_key_inside_a_backend_lists_the_known_keys_without_the_union_tag
         (
             ["hal.sim.faults=[{kind: nope}]"],
             "hal.sim.faults[0].kind: got 'nope' (expected one of: 'camera_stop', 'camera_freeze', "
-            "'arm_disconnect', 'arm_protective_stop', 'gripper_timeout', 'device_hang')",
+            "'arm_disconnect', 'arm_protective_stop', 'gripper_timeout', 'device_hang', 'physics_blowup')",
         ),
         (["hal.foo.bar=1"], "hal.foo: unknown key (expected one of: arm, gripper, cameras, sim)"),
         (["runtime.rate_hz.x=1"], "runtime.rate_hz: is a value (20), not a section; cannot set runtime.rate_hz.x"),
