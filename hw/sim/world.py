@@ -161,7 +161,6 @@ class SimWorld:
         self.step_count = 0
         # the first divergence of this episode (None: the physics stayed finite); see _step_once
         self.divergence: Divergence | None = None
-        self._bad_seen: tuple[int, ...] = (0,) * len(_DIVERGENCE_WARNINGS)
         self._hooks: list[StepHook] = [e.on_step for e in self.elements if e.on_step is not None]
         self._reset_listeners: list[Callable[[int | None], None]] = []
         self._texture_versions: dict[int, int] = {}
@@ -296,7 +295,7 @@ class SimWorld:
         t0 = float(self.data.time)
         mujoco.mj_step(self.model, self.data)
         self.step_count += 1
-        if self._bad_warnings() != self._bad_seen:
+        if self.data.time < t0:  # MuJoCo reset the state inside the step (it zeroes the time)
             self._on_divergence(t0)
         self.gripper_force_norm = float(np.linalg.norm(self._contact_total()))
         self.arm_ctl.after_step()
@@ -304,10 +303,6 @@ class SimWorld:
             self._apply_fault(kind, target)
         for hook in self._hooks:
             hook(self)
-
-    def _bad_warnings(self) -> tuple[int, ...]:
-        w = self.data.warning
-        return tuple(int(w[k].number) for _, k in _DIVERGENCE_WARNINGS)
 
     def _joint_of(self, warning: str, index: int) -> str:
         """The joint that MuJoCo's warning index falls in: a qpos address for "bad qpos", a
@@ -326,12 +321,11 @@ class SimWorld:
         stiff contact): keep sim time continuous, record what diverged, and stop the arm with a
         latched protective stop, as a real controller would on a state it cannot trust. The
         episode that follows is reported as invalid (:attr:`divergence`)."""
-        before, now = self._bad_seen, self._bad_warnings()
-        self._bad_seen = now
         self.data.time = t0 + self.timestep  # mj_resetData zeroed it
-        fired = [(n, k) for (n, k), b, a in zip(_DIVERGENCE_WARNINGS, before, now, strict=True) if a > b]
-        name, kind = fired[0]
-        index = int(self.data.warning[kind].lastinfo)
+        # the reset cleared the warning counters, then counted the one that caused it
+        w = self.data.warning
+        name, kind = next(((n, k) for n, k in _DIVERGENCE_WARNINGS if int(w[k].number) > 0), _DIVERGENCE_WARNINGS[0])
+        index = int(w[kind].lastinfo)
         div = Divergence(time=t0, warning=name, index=index, joint=self._joint_of(name, index))
         if self.divergence is None:
             self.divergence = div
@@ -487,7 +481,6 @@ class SimWorld:
             mujoco.mj_forward(m, d)
             self.gripper_force_norm = 0.0
             self.divergence = None
-            self._bad_seen = self._bad_warnings()
             for fn in self._reset_listeners:
                 fn(seed)
         log.info("sim episode reset", sim_time=round(t, 4), seed=seed)
