@@ -10,7 +10,8 @@ is found on disk and skipped):
     tools/experiments.py run grasp-single ...      # train what is missing, then evaluate (vista-rt train / eval)
     tools/experiments.py report                    # tables (JSON + Markdown) and plots under results/
 
-``run`` takes ``--trials`` (episodes per configuration, default 10, the paper's count),
+``run`` takes ``--trials`` (episodes per configuration; by default the experiment's own count:
+10, the paper's, and 40 for the model-size reference),
 ``--steps`` and ``--lr`` (the training recipe, by default ``vista-rt train``'s: 6000 steps at
 3e-4). Checkpoints are named by recipe, and an evaluation is redone when the checkpoint it was
 made with is not the one the recipe names. Evaluation uses the simulator's oracle VDF, the
@@ -103,6 +104,7 @@ class Experiment:
     paper: str  # what the paper reports, for the comparison in the report
     metrics: tuple[str, ...] = ("SR",)
     record: bool = False  # keep the episodes' perception streams (VDF dispersion analysis)
+    trials: int = 10  # episodes per configuration unless ``run --trials`` says otherwise
 
 
 def _trains(dataset: str, variants: Sequence[str], demos: int = 20) -> tuple[Train, ...]:
@@ -192,6 +194,7 @@ EXPERIMENTS = {
             "(not in the paper) the issue's goal: p50 <= 40 ms / p99 <= 50 ms at a success rate no lower than with "
             "the reference setting",
             ("SR", "FR", "damage"),
+            trials=40,  # a success-rate comparison between two sizes of one policy needs more than 10
         ),
         Experiment(
             "robustness",
@@ -592,7 +595,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     d = sub.add_parser("datasets", help="record the expert demonstration datasets that are missing")
     r = sub.add_parser("run", help="train what is missing and evaluate")
     r.add_argument("experiments", nargs="+", choices=[*EXPERIMENTS, "all"])
-    r.add_argument("--trials", type=int, default=10, help="episodes per configuration (default 10)")
+    r.add_argument(
+        "--trials", type=int, default=None, help="episodes per configuration (default: the experiment's, 10 or 40)"
+    )
     r.add_argument("--only", nargs="*", default=None, metavar="LABEL", help="only these methods")
     r.add_argument("--threads", type=int, default=2, help="torch threads per training run (default 2)")
     rp = sub.add_parser("report", help="tables and plots from what has been evaluated")
@@ -605,6 +610,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.add_argument("--lr", type=float, default=DEFAULT_LR, help=f"peak learning rate (default {DEFAULT_LR:g})")
         p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     args = ap.parse_args(argv)
+    if getattr(args, "trials", None) is not None and args.trials < 1:
+        ap.error(f"--trials must be at least 1, got {args.trials}")
     recipe = Recipe(args.steps, args.lr, args.seed, getattr(args, "threads", 2))
     if args.cmd == "datasets":
         for ds in DATASETS.values():
@@ -622,7 +629,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     continue
                 ckpt = train(exp, tr, args.out, args.data, recipe)
                 for test in exp.tests:
-                    evaluate(exp, tr, test, ckpt, args.out, args.trials)
+                    evaluate(exp, tr, test, ckpt, args.out, exp.trials if args.trials is None else args.trials)
         print(f"report: {report(args.out, args.data, recipe)}")
         return 0
     print(f"report: {report(args.out, args.data, recipe)}")

@@ -65,3 +65,10 @@ def test_the_report_tabulates_eval_results(exps: ModuleType, tmp_path: Path) -> 
     saved = json.loads((tmp_path / "summary.json").read_text())
     assert saved[exp.key]["results"][tr.label][test.name]["SR"] == 70.0
     assert "cap-multi" not in saved  # nothing evaluated there
+
+
+def test_run_refuses_a_trial_count_below_one(exps: ModuleType, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        exps.main(["run", "reference", "--trials", "0"])
+    assert exc.value.code == 2
+    assert "--trials must be at least 1, got 0" in capsys.readouterr().err
