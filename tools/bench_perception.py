@@ -52,7 +52,11 @@ def main() -> int:
     K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
     K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
     frames = [
-        (cv2.resize(s.color, (640, 480)), cv2.resize(s.depth, (640, 480), interpolation=cv2.INTER_NEAREST), s.gripper)
+        (
+            np.asarray(cv2.resize(s.color, (640, 480)), dtype=np.uint8),
+            np.asarray(cv2.resize(s.depth, (640, 480), interpolation=cv2.INTER_NEAREST), dtype=np.float32),
+            s.gripper,
+        )
         for s in cap.samples
     ]
     eng = VisionPerception(load_segnet(), K, cap.T_G_cam, 16, EnergyConfig(), threads=args.threads)

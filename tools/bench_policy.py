@@ -61,7 +61,7 @@ def capture_observations(seconds: float, seed: int) -> list[Any]:
     try:
         asyncio.run(app.run_episodes(cfg))
     finally:
-        app.make_policy = original  # type: ignore[assignment]
+        app.make_policy = original
     return [o for o in got if o.t - got[0].t >= 1.0]
 
 

@@ -101,10 +101,10 @@ def bench_append(out: Path, n: int) -> None:
     rec.close()
     print(f"append cost over {n} records per stream (us):")
     print(f"  {'stream':14s} {'fields':>6s} {'p50':>7s} {'p99':>7s} {'max':>7s}")
-    fields = {s: len(f) for s, f in tick_records(0, rng).items()} | {"camera/wrist": 4}
+    n_fields = {s: len(f) for s, f in tick_records(0, rng).items()} | {"camera/wrist": 4}
     for stream, c in costs.items():
         us = [v * 1e6 for v in c]
-        print(f"  {stream:14s} {fields[stream]:6d} {pct(us, 50):7.1f} {pct(us, 99):7.1f} {max(us):7.1f}")
+        print(f"  {stream:14s} {n_fields[stream]:6d} {pct(us, 50):7.1f} {pct(us, 99):7.1f} {max(us):7.1f}")
 
 
 async def loop_lateness(seconds: float, rec: Recorder | None) -> list[float]:

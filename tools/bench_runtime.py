@@ -129,7 +129,7 @@ async def service_under_load(seconds: float) -> dict[str, Any]:
     stats = StageTable()
     task = get_task(cfg.task.name)
     async with app.open_hal(cfg, clock, task) as hal:
-        world = hal.extras["sim_world"]
+        world: Any = hal.extras["sim_world"]
         policy = LoadedPolicy(app.make_policy(cfg, hal, task), forward)
         perception = app.make_perception(cfg, hal)
         g = hal.gripper
@@ -164,7 +164,7 @@ def ring_rates(n: int = 2000) -> list[str]:
     from hw.ring import RingBuffer
 
     out = []
-    for name, fields in {
+    layouts: dict[str, dict[str, tuple[tuple[int, ...], type[np.generic]]]] = {
         "wrist RGB-D 424x240": {"color": ((240, 424, 3), np.uint8), "depth": ((240, 424), np.float32)},
         "arm state (4x6 + 4)": {
             "a": ((6,), np.float64),
@@ -173,7 +173,8 @@ def ring_rates(n: int = 2000) -> list[str]:
             "d": ((6,), np.float64),
             "e": ((4,), np.float64),
         },
-    }.items():
+    }
+    for name, fields in layouts.items():
         ring = RingBuffer(fields, 64)
         vals = {k: np.ones(s, d) for k, (s, d) in fields.items()}
         t0 = time.perf_counter()

@@ -475,7 +475,8 @@ def _contact_frames(path: Path, demos: int) -> list[tuple[int, int, str]]:
     ds = open_demonstrations(path)
     c = np.asarray(ds.array("c_t")[:])
     ends = np.asarray(ds.episode_ends[:demos], dtype=np.int64)
-    variants = [str(v.get("variant", "")) for v in ds.attrs.get("episodes", [])]
+    episodes: list[dict[str, Any]] = list(ds.attrs.get("episodes", []))  # type: ignore[arg-type]
+    variants = [str(v.get("variant", "")) for v in episodes]
     out: list[tuple[int, int, str]] = []
     start = 0
     for e, end in enumerate(ends.tolist()):

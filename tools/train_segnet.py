@@ -195,7 +195,7 @@ def capture(n_episodes: int, seed0: int, split: str, every: int = 1, progress: b
         try:
             asyncio.run(app.run_episodes(cfg))
         finally:
-            app.make_perception = original  # type: ignore[assignment]
+            app.make_perception = original
         if progress:
             print(f"  captured episode {ep + 1}/{n_episodes} (seed {seed}): {len(samples)} frames", flush=True)
     return Capture(K=meta["K"], T_G_cam=meta["T"], samples=samples)
@@ -288,9 +288,9 @@ def main() -> int:
         x = torch.from_numpy(np.stack(xs).astype(np.float32))
         y = torch.from_numpy(np.stack(ys))
         logits = model(x)
-        loss = F.cross_entropy(logits, y, weight=class_w)
+        loss: torch.Tensor = F.cross_entropy(logits, y, weight=class_w)
         opt.zero_grad(set_to_none=True)
-        loss.backward()
+        torch.autograd.backward(loss)
         opt.step()
         sched.step()
         if step % 200 == 0 and step < args.steps:  # checkpoint: a long run on a busy machine keeps its progress
