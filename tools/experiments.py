@@ -433,37 +433,64 @@ def _plot_box(groups: dict[str, np.ndarray], path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def dispersion_section(exp: Experiment, out: Path) -> tuple[list[str], dict[str, Any]]:
+def _previous_summary(out: Path) -> dict[str, Any]:
+    prev = _load(out / "summary.json")
+    return prev if isinstance(prev, dict) else {}
+
+
+def dispersion_section(exp: Experiment, out: Path, previous: dict[str, Any]) -> tuple[list[str], dict[str, Any]]:
+    """E_spatial during contact per method. Per-frame values come from the evaluation recordings
+    (``runs/``, not committed) and are kept in ``vdf_contact/<method>.npy`` (committed), so a later
+    report on a machine without the recordings still has them; a method with neither keeps the
+    statistics of the previous report (``summary.json``), marked as such. The box plot is redrawn
+    only when it would show every method the previous one showed."""
+    cache = out / exp.key / "vdf_contact"
+    prev_exp = previous.get(exp.key, {}) if isinstance(previous.get(exp.key), dict) else {}
+    prev_stats: dict[str, Any] = prev_exp.get("vdf_contact", {}) or {}
+    stats: dict[str, Any] = {}
     groups: dict[str, np.ndarray] = {}
     for tr in exp.trains:
-        groups[tr.label] = np.concatenate([contact_energy(exp, tr, t, out) for t in exp.tests])
-    stats = {
-        k: {
-            "frames": int(v.size),
-            "median_mm": float(np.median(v)),
-            "iqr_mm": float(np.subtract(*np.percentile(v, [75, 25]))),
-            "std_mm": float(np.std(v)),
-        }
-        for k, v in groups.items()
-        if v.size
-    }
+        v = np.concatenate([contact_energy(exp, tr, t, out) for t in exp.tests])
+        npy = cache / f"{tr.label}.npy"
+        if v.size:
+            cache.mkdir(parents=True, exist_ok=True)
+            np.save(npy, v.astype(np.float32))
+        elif npy.is_file():
+            v = np.load(npy).astype(np.float64)
+        if v.size:
+            groups[tr.label] = v
+            stats[tr.label] = {
+                "frames": int(v.size),
+                "median_mm": float(np.median(v)),
+                "iqr_mm": float(np.subtract(*np.percentile(v, [75, 25]))),
+                "std_mm": float(np.std(v)),
+            }
+        elif tr.label in prev_stats:
+            stats[tr.label] = {**prev_stats[tr.label], "from_previous_report": True}
     if not stats:
         return [], {}
-    _plot_box(groups, out / exp.key / "vdf_dispersion.png", f"{exp.key}: VDF energy during contact")
+    png = out / exp.key / "vdf_dispersion.png"
+    shown_before = list(prev_exp.get("vdf_plot", [k for k in prev_stats]))
+    if png.is_file() and not set(shown_before) <= set(groups):
+        shown = [k for k in shown_before if k in stats]
+    else:
+        _plot_box(groups, png, f"{exp.key}: VDF energy during contact")
+        shown = list(groups)
+    rows = []
+    for k, s in stats.items():
+        name = f"{k} (previous report)" if s.get("from_previous_report") else k
+        rows.append([name, str(s["frames"]), f"{s['median_mm']:.2f}", f"{s['iqr_mm']:.2f}", f"{s['std_mm']:.2f}"])
     lines = [
         "",
         "### VDF during contact (c_t >= 0.5), per method",
         "",
-        *_md(
-            ["method", "frames", "median (mm)", "IQR (mm)", "std (mm)"],
-            [
-                [k, str(s["frames"]), f"{s['median_mm']:.2f}", f"{s['iqr_mm']:.2f}", f"{s['std_mm']:.2f}"]
-                for k, s in stats.items()
-            ],
-        ),
+        *_md(["method", "frames", "median (mm)", "IQR (mm)", "std (mm)"], rows),
         "",
         "![VDF dispersion](vdf_dispersion.png)",
+        "",
+        f"Box plot: {', '.join(shown)}.",
     ]
+    stats["_plot"] = shown
     return lines, stats
 
 
@@ -487,26 +514,46 @@ def _contact_frames(path: Path, demos: int) -> list[tuple[int, int, str]]:
     return out
 
 
-def feature_similarity(out: Path, data: Path, recipe: Recipe) -> tuple[list[str], dict[str, Any]]:
+def _similarity_lines(result: dict[str, Any]) -> list[str]:
+    lines = ["", "## Feature similarity (grasp-multi checkpoints, grasping-multi demonstrations)", ""]
+    for key, r in result.items():
+        prev = r.get("from_previous_report")
+        note = " (from the previous report: the checkpoint is not on this machine)" if prev else ""
+        if key.endswith("_around_contact"):
+            label, branch = key.removesuffix("_around_contact").split("_", 1)
+            names = [f"{d:+d}" for d in r["frames_from_contact"]]
+            lines += [
+                f"`{label}` {branch} feature, frames relative to first contact (c_t >= 0.5), "
+                f"episode {r['episode']}{note}:",
+                "",
+            ]
+        else:
+            names = list(r["variants"])
+            lines += [f"`vista` deformation feature 5 frames after first contact, one episode per object{note}:", ""]
+        cells = [[n, *(f"{x:.2f}" for x in row)] for n, row in zip(names, r["cosine"], strict=True)]
+        lines += [*_md(["", *names], cells), ""]
+    return lines if result else []
+
+
+def feature_similarity(
+    out: Path, data: Path, recipe: Recipe, previous: dict[str, Any] | None = None
+) -> tuple[list[str], dict[str, Any]]:
     """Cosine similarity of the encoders' features over six frames of a demonstration around its
     first contact (3 before, 3 after): ``vista``'s gated deformation feature and ``dp3``'s point
     cloud feature (the paper's block-diagonal analysis), plus ``vista``'s deformation feature of
-    different objects, each in contact (its cross-object invariance)."""
+    different objects, each in contact (its cross-object invariance). A matrix whose checkpoint
+    or dataset is not on this machine keeps the previous report's values, marked as such."""
     import torch
 
     from vista_rt.learning.checkpoint import load_checkpoint
     from vista_rt.learning.data import SequenceSampler, load_demonstrations
 
     exp = EXPERIMENTS["grasp-multi"]
-    lines = ["", "## Feature similarity (grasp-multi checkpoints, grasping-multi demonstrations)", ""]
     result: dict[str, Any] = {}
     contact = _contact_frames(data / "grasping-multi", 20) if (data / "grasping-multi").is_dir() else []
-    if not contact:
-        return [], {}
-    ep0, k0, _ = contact[0]
-    rows = [k0 - 3, k0 - 2, k0 - 1, k0 + 1, k0 + 3, k0 + 5]
-    names = [f"{r - k0:+d}" for r in rows]
-    for label, branch in (("vista", "deformation"), ("dp3", "vision")):
+    for label, branch in (("vista", "deformation"), ("dp3", "vision")) if contact else ():
+        ep0, k0, _ = contact[0]
+        rows = [k0 - 3, k0 - 2, k0 - 1, k0 + 1, k0 + 3, k0 + 5]
         tr = next(t for t in exp.trains if t.label == label)
         ckpt = checkpoint_dir(out, exp, tr, recipe)
         if not any(ckpt.glob("*.json")):
@@ -534,9 +581,6 @@ def feature_similarity(out: Path, data: Path, recipe: Recipe) -> tuple[list[str]
             "frames_from_contact": [r - k0 for r in rows],
             "cosine": sim.round(3).tolist(),
         }
-        lines += [f"`{label}` {branch} feature, frames relative to first contact (c_t >= 0.5), episode {ep0}:", ""]
-        lines += _md(["", *names], [[n, *(f"{x:.2f}" for x in srow)] for n, srow in zip(names, sim, strict=True)])
-        lines.append("")
         if label == "vista":
             picked: dict[str, tuple[int, int]] = {}
             for e, k, v in contact:
@@ -546,11 +590,10 @@ def feature_similarity(out: Path, data: Path, recipe: Recipe) -> tuple[list[str]
             fv = fv / fv.norm(dim=1, keepdim=True).clamp_min(1e-12)
             simv = (fv @ fv.T).numpy()
             result["vista_deformation_across_objects"] = {"variants": objs, "cosine": simv.round(3).tolist()}
-            lines += ["`vista` deformation feature 5 frames after first contact, one episode per object:", ""]
-            cells = [[n, *(f"{x:.2f}" for x in srow)] for n, srow in zip(objs, simv, strict=True)]
-            lines += _md(["", *objs], cells)
-            lines.append("")
-    return (lines, result) if result else ([], {})
+    for key, r in ((previous or {}).get("feature_similarity") or {}).items():
+        if key not in result and isinstance(r, dict):
+            result[key] = {**r, "from_previous_report": True}
+    return _similarity_lines(result), result
 
 
 def report(out: Path, data: Path, recipe: Recipe) -> Path:
@@ -563,6 +606,7 @@ def report(out: Path, data: Path, recipe: Recipe) -> Path:
         "",
     ]
     summary: dict[str, Any] = {}
+    previous = _previous_summary(out)
     for exp in EXPERIMENTS.values():
         headers, rows, table = experiment_table(exp, out)
         if not rows:
@@ -571,14 +615,17 @@ def report(out: Path, data: Path, recipe: Recipe) -> Path:
         _plot_bars(exp, table, out / exp.key / "summary.png")
         exp_lines = [f"## {exp.key}: {exp.title}", "", *_md(headers, rows), "", f"Paper: {exp.paper}.", ""]
         exp_lines += [f"![{exp.key}]({exp.key}/summary.png)", ""]
-        disp_lines, disp = dispersion_section(exp, out) if exp.record else ([], {})
+        disp_lines, disp = dispersion_section(exp, out, previous) if exp.record else ([], {})
+        plot = disp.pop("_plot", None)
         exp_lines += [ln.replace("](vdf", f"]({exp.key}/vdf") for ln in disp_lines]
         cmd = f"tools/experiments.py run {exp.key} && tools/experiments.py report"
         exp_lines += ["", f"Regenerate: `{cmd}`", ""]
         lines += exp_lines
         summary[exp.key] = {"title": exp.title, "results": table, "vdf_contact": disp, "paper": exp.paper}
+        if plot is not None:
+            summary[exp.key]["vdf_plot"] = plot
         (out / exp.key / "summary.md").write_text("\n".join(exp_lines) + "\n")
-    sim_lines, sim = feature_similarity(out, data, recipe)
+    sim_lines, sim = feature_similarity(out, data, recipe, previous)
     lines += sim_lines
     summary["feature_similarity"] = sim
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")

@@ -72,3 +72,45 @@ def test_run_refuses_a_trial_count_below_one(exps: ModuleType, capsys: pytest.Ca
         exps.main(["run", "reference", "--trials", "0"])
     assert exc.value.code == 2
     assert "--trials must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_the_report_keeps_what_it_cannot_recompute(exps: ModuleType, tmp_path: Path) -> None:
+    """Recordings and checkpoints are not committed: a report on a machine without them takes
+    the VDF values from the committed per-frame cache, else the previous report's statistics
+    (marked), and leaves a box plot alone that would lose methods."""
+    import numpy as np
+
+    exp = exps.EXPERIMENTS["grasp-multi"]
+    vista, dp3 = exp.trains[0], exp.trains[1]
+    assert (vista.label, dp3.label) == ("vista", "dp3")
+    for tr in (vista, dp3):
+        d = tmp_path / exp.key / exps.eval_name(tr, exp.tests[0])
+        d.mkdir(parents=True)
+        ckpt = exps.checkpoint_dir(tmp_path, exp, tr, exps.Recipe())
+        summary = {"all": {"n": 10, "SR": 50.0}}
+        res = {"summary": summary, "complete": True, "episodes": 10, "policy": f"{tr.variant} ({ckpt.name})"}
+        (d / "results.json").write_text(json.dumps(res))
+    cache = tmp_path / exp.key / "vdf_contact"
+    cache.mkdir()
+    np.save(cache / "vista.npy", np.array([1.0, 2.0, 3.0, 4.0, 5.0], dtype=np.float32))
+    png = tmp_path / exp.key / "vdf_dispersion.png"
+    png.write_bytes(b"an earlier plot")
+    old = {"median_mm": 9.5, "iqr_mm": 1.25, "std_mm": 0.5, "frames": 77}
+    sim = {"vista_deformation_across_objects": {"variants": ["a", "b"], "cosine": [[1.0, 0.25], [0.25, 1.0]]}}
+    previous = {exp.key: {"vdf_contact": {"vista": old, "dp3": old}}, "feature_similarity": sim}
+    (tmp_path / "summary.json").write_text(json.dumps(previous))
+
+    text = exps.report(tmp_path, tmp_path / "no-data", exps.Recipe()).read_text()
+    assert "| vista | 5 | 3.00 | 2.00 | 1.41 |" in text  # from the cache, not the old statistics
+    assert "| dp3 (previous report) | 77 | 9.50 | 1.25 | 0.50 |" in text
+    assert png.read_bytes() == b"an earlier plot"  # redrawing it would drop dp3
+    assert "Box plot: vista, dp3." in text
+    assert "| a | 1.00 | 0.25 |" in text and "from the previous report" in text
+    saved = json.loads((tmp_path / "summary.json").read_text())
+    assert saved[exp.key]["vdf_contact"]["dp3"]["from_previous_report"] is True
+    assert saved[exp.key]["vdf_contact"]["vista"]["frames"] == 5
+
+    (cache / "dp3.npy").write_bytes((cache / "vista.npy").read_bytes())
+    text = exps.report(tmp_path, tmp_path / "no-data", exps.Recipe()).read_text()
+    assert "previous report)" not in text.split("## Feature")[0]
+    assert png.read_bytes() != b"an earlier plot"  # every method has values now: redrawn
