@@ -110,17 +110,33 @@ _DIVERGENCE_WARNINGS = (
 )
 
 
+# A free object faster than this is a contact resolved as an impulse (a deep penetration, e.g.
+# fingers closed onto a small box that slipped between them), not physics: nothing in the scenes
+# moves faster than ~1 m/s under control, and falling from the 1 m scene height gives 4.4 m/s.
+# Checked every RUNAWAY_CHECK_STEPS physics steps (10 ms): a flung object stays fast far longer.
+RUNAWAY_SPEED = 10.0  # m/s
+RUNAWAY_CHECK_STEPS = 5
+RUNAWAY = "runaway object"
+
+
 @dataclass(frozen=True, slots=True)
 class Divergence:
-    """The physics blew up: MuJoCo found NaN, Inf or huge values and reset the state."""
+    """The physics blew up: MuJoCo found NaN, Inf or huge values and reset the state, or a free
+    object was flung faster than :data:`RUNAWAY_SPEED`."""
 
     time: float  # sim time of the step that diverged, s
-    warning: str  # "bad qpos" / "bad qvel" / "bad qacc"
+    warning: str  # "bad qpos" / "bad qvel" / "bad qacc" / RUNAWAY
     index: int  # where MuJoCo found it: a qpos address ("bad qpos") or a degree of freedom
     joint: str  # the joint of that index ("" when unnamed)
+    speed: float = 0.0  # RUNAWAY: the object's linear speed, m/s
 
     def describe(self) -> str:
         joint = f" (joint {self.joint!r})" if self.joint else ""
+        if self.warning == RUNAWAY:
+            return (
+                f"simulation diverged at t={self.time:.3f} s: {RUNAWAY}{joint} at {self.speed:.1f} m/s "
+                f"(over {RUNAWAY_SPEED:g} m/s: a penetration resolved as an impulse)"
+            )
         where = f"{self.warning} at {'qpos' if self.warning == 'bad qpos' else 'DOF'} {self.index}{joint}"
         return f"simulation diverged at t={self.time:.3f} s: {where}; MuJoCo reset the state"
 
@@ -251,6 +267,10 @@ class SimWorld:
                 b = int(m.jnt_bodyid[j])
                 if b != self.groot_body:
                     self.object_bodies[str(m.body(b).name)] = b
+        # the objects' free joints: linear-velocity DOF addresses (3 each) and joint ids
+        free = [int(m.body_jntadr[b]) for b in self.object_bodies.values()]
+        self._object_joints = np.array(free, dtype=np.intp)
+        self._object_lin_dofs = np.array([m.jnt_dofadr[j] + k for j in free for k in range(3)], dtype=np.intp)
 
     # ------------------------------------------------------------------ time
     @property
@@ -297,6 +317,8 @@ class SimWorld:
         self.step_count += 1
         if self.data.time < t0:  # MuJoCo reset the state inside the step (it zeroes the time)
             self._on_divergence(t0)
+        elif self.step_count % RUNAWAY_CHECK_STEPS == 0 and self._object_lin_dofs.size:
+            self._check_runaway(t0)
         self.gripper_force_norm = float(np.linalg.norm(self._contact_total()))
         self.arm_ctl.after_step()
         for kind, target in self.faults.due(self.data.time):
@@ -315,6 +337,21 @@ class SimWorld:
         else:
             return ""
         return mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or ""
+
+    def _check_runaway(self, t0: float) -> None:
+        v = self.data.qvel[self._object_lin_dofs].reshape(-1, 3)
+        speed = np.sqrt(np.einsum("ij,ij->i", v, v))
+        k = int(np.argmax(speed))
+        if speed[k] <= RUNAWAY_SPEED or self.divergence is not None:
+            return
+        j = int(self._object_joints[k])
+        name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_JOINT, j) or ""
+        div = Divergence(
+            time=t0, warning=RUNAWAY, index=int(self.model.jnt_dofadr[j]), joint=name, speed=float(speed[k])
+        )
+        self.divergence = div
+        log.error("sim object runaway", sim_time=round(t0, 4), joint=name, speed=round(float(speed[k]), 2))
+        self.arm_ctl.trip_protective_stop(div.describe())
 
     def _on_divergence(self, t0: float) -> None:
         """MuJoCo reset the state inside the last step (a numerical blow-up: penetration, a

@@ -258,3 +258,43 @@ def test_lockstep_calls_run_inline_unless_a_hang_is_armed_or_a_call_is_queued() 
     finally:
         worker.close()
         board.close()
+
+
+def test_an_object_flung_faster_than_physics_allows_marks_a_divergence_and_stops_the_arm() -> None:
+    """A deep penetration resolved as an impulse (fingers closed onto a small box between them)
+    throws the object tens of m/s: the world reports it as a divergence, as a blow-up."""
+    from hw.sim.world import RUNAWAY, RUNAWAY_SPEED
+
+    hal, world, clock = build()
+
+    async def main() -> None:
+        arm = hal.arm
+        await arm.open()
+        try:
+            clock.advance(0.1)
+            assert world.divergence is None
+            assert world.object_bodies, "the default scene has a free object"
+            b = next(iter(world.object_bodies.values()))
+            dof = int(world.model.jnt_dofadr[world.model.body_jntadr[b]])
+            with world.lock:  # just under the bound: physics, not a divergence
+                world.data.qvel[dof : dof + 3] = (0.0, 0.6 * RUNAWAY_SPEED, 0.0)
+            clock.advance(0.02)
+            assert world.divergence is None
+            st = await arm.read_state()
+            assert st.safety_mode == SafetyMode.NORMAL
+            t0 = world.time
+            with world.lock:
+                world.data.qvel[dof : dof + 3] = (0.0, 0.0, 8.0 * RUNAWAY_SPEED)
+            clock.advance(0.05)
+            div = world.divergence
+            assert div is not None and div.warning == RUNAWAY and div.index == dof and div.joint
+            assert div.speed > RUNAWAY_SPEED and t0 <= div.time <= t0 + 0.011
+            assert "runaway object" in div.describe()
+            assert (await arm.read_state()).safety_mode == SafetyMode.PROTECTIVE_STOP
+            world.reset(1)
+            clock.advance(0.1)
+            assert world.divergence is None
+        finally:
+            await arm.close()
+
+    run(main())
