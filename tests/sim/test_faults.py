@@ -5,6 +5,8 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections.abc import Awaitable, Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -103,36 +105,43 @@ def test_injected_protective_stop_is_a_real_one() -> None:
     run(main())
 
 
-def test_a_physics_blowup_is_detected_time_stays_continuous_and_the_arm_stops() -> None:
+def _divergence_case(case: Callable[[Any, Any, Any], Awaitable[None]]) -> None:
+    """Open the sim arm, let 0.1 s of clean physics pass, then run ``case(hal, world, clock)``."""
     hal, world, clock = build()
 
     async def main() -> None:
-        arm = hal.arm
-        await arm.open()
+        await hal.arm.open()
         try:
             clock.advance(0.1)
             assert world.divergence is None
-            t0 = world.time
-            world.inject("physics_blowup")
-            clock.advance(0.05)
-            div = world.divergence
-            assert div is not None and div.warning == "bad qvel" and div.time == pytest.approx(t0, abs=0.003)
-            assert 0 <= div.index < world.model.nv and div.joint  # the first DOF over the limit, named
-            assert world.time >= t0 + 0.05 - 1e-9  # MuJoCo zeroed the time; the world restored it
-            assert np.all(np.isfinite(world.data.qpos))
-            st = await arm.read_state()
-            assert st.safety_mode == SafetyMode.PROTECTIVE_STOP
-            assert "simulation diverged" in world.arm_ctl.stop_reason
-            clock.advance(0.1)
-            assert world.divergence is div  # the first divergence is kept
-            world.reset(1)
-            assert world.divergence is None  # a new episode starts clean
-            clock.advance(0.1)
-            assert world.divergence is None
+            await case(hal, world, clock)
         finally:
-            await arm.close()
+            await hal.arm.close()
 
     run(main())
+
+
+def test_a_physics_blowup_is_detected_time_stays_continuous_and_the_arm_stops() -> None:
+    async def case(hal: Any, world: Any, clock: Any) -> None:
+        t0 = world.time
+        world.inject("physics_blowup")
+        clock.advance(0.05)
+        div = world.divergence
+        assert div is not None and div.warning == "bad qvel" and div.time == pytest.approx(t0, abs=0.003)
+        assert 0 <= div.index < world.model.nv and div.joint  # the first DOF over the limit, named
+        assert world.time >= t0 + 0.05 - 1e-9  # MuJoCo zeroed the time; the world restored it
+        assert np.all(np.isfinite(world.data.qpos))
+        st = await hal.arm.read_state()
+        assert st.safety_mode == SafetyMode.PROTECTIVE_STOP
+        assert "simulation diverged" in world.arm_ctl.stop_reason
+        clock.advance(0.1)
+        assert world.divergence is div  # the first divergence is kept
+        world.reset(1)
+        assert world.divergence is None  # a new episode starts clean
+        clock.advance(0.1)
+        assert world.divergence is None
+
+    _divergence_case(case)
 
 
 def test_gripper_timeout_raises_after_the_call_timeout() -> None:
@@ -265,36 +274,27 @@ def test_an_object_flung_faster_than_physics_allows_marks_a_divergence_and_stops
     throws the object tens of m/s: the world reports it as a divergence, as a blow-up."""
     from hw.sim.world import RUNAWAY, RUNAWAY_SPEED
 
-    hal, world, clock = build()
+    async def case(hal: Any, world: Any, clock: Any) -> None:
+        assert world.object_bodies, "the default scene has a free object"
+        b = next(iter(world.object_bodies.values()))
+        dof = int(world.model.jnt_dofadr[world.model.body_jntadr[b]])
+        with world.lock:  # just under the bound: physics, not a divergence
+            world.data.qvel[dof : dof + 3] = (0.0, 0.6 * RUNAWAY_SPEED, 0.0)
+        clock.advance(0.02)
+        assert world.divergence is None
+        st = await hal.arm.read_state()
+        assert st.safety_mode == SafetyMode.NORMAL
+        t0 = world.time
+        with world.lock:
+            world.data.qvel[dof : dof + 3] = (0.0, 0.0, 8.0 * RUNAWAY_SPEED)
+        clock.advance(0.05)
+        div = world.divergence
+        assert div is not None and div.warning == RUNAWAY and div.index == dof and div.joint
+        assert div.speed > RUNAWAY_SPEED and t0 <= div.time <= t0 + 0.011
+        assert "runaway object" in div.describe()
+        assert (await hal.arm.read_state()).safety_mode == SafetyMode.PROTECTIVE_STOP
+        world.reset(1)
+        clock.advance(0.1)
+        assert world.divergence is None
 
-    async def main() -> None:
-        arm = hal.arm
-        await arm.open()
-        try:
-            clock.advance(0.1)
-            assert world.divergence is None
-            assert world.object_bodies, "the default scene has a free object"
-            b = next(iter(world.object_bodies.values()))
-            dof = int(world.model.jnt_dofadr[world.model.body_jntadr[b]])
-            with world.lock:  # just under the bound: physics, not a divergence
-                world.data.qvel[dof : dof + 3] = (0.0, 0.6 * RUNAWAY_SPEED, 0.0)
-            clock.advance(0.02)
-            assert world.divergence is None
-            st = await arm.read_state()
-            assert st.safety_mode == SafetyMode.NORMAL
-            t0 = world.time
-            with world.lock:
-                world.data.qvel[dof : dof + 3] = (0.0, 0.0, 8.0 * RUNAWAY_SPEED)
-            clock.advance(0.05)
-            div = world.divergence
-            assert div is not None and div.warning == RUNAWAY and div.index == dof and div.joint
-            assert div.speed > RUNAWAY_SPEED and t0 <= div.time <= t0 + 0.011
-            assert "runaway object" in div.describe()
-            assert (await arm.read_state()).safety_mode == SafetyMode.PROTECTIVE_STOP
-            world.reset(1)
-            clock.advance(0.1)
-            assert world.divergence is None
-        finally:
-            await arm.close()
-
-    run(main())
+    _divergence_case(case)
