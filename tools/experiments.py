@@ -438,12 +438,15 @@ def _previous_summary(out: Path) -> dict[str, Any]:
     return prev if isinstance(prev, dict) else {}
 
 
-def dispersion_section(exp: Experiment, out: Path, previous: dict[str, Any]) -> tuple[list[str], dict[str, Any]]:
+def dispersion_section(
+    exp: Experiment, out: Path, previous: dict[str, Any]
+) -> tuple[list[str], dict[str, Any], list[str]]:
     """E_spatial during contact per method. Per-frame values come from the evaluation recordings
     (``runs/``, not committed) and are kept in ``vdf_contact/<method>.npy`` (committed), so a later
     report on a machine without the recordings still has them; a method with neither keeps the
     statistics of the previous report (``summary.json``), marked as such. The box plot is redrawn
-    only when it would show every method the previous one showed."""
+    only when it would show every method the previous one showed. Returns the report lines, the
+    statistics per method and the methods the box plot shows."""
     cache = out / exp.key / "vdf_contact"
     prev_exp = previous.get(exp.key, {}) if isinstance(previous.get(exp.key), dict) else {}
     prev_stats: dict[str, Any] = prev_exp.get("vdf_contact", {}) or {}
@@ -468,9 +471,9 @@ def dispersion_section(exp: Experiment, out: Path, previous: dict[str, Any]) -> 
         elif tr.label in prev_stats:
             stats[tr.label] = {**prev_stats[tr.label], "from_previous_report": True}
     if not stats:
-        return [], {}
+        return [], {}, []
     png = out / exp.key / "vdf_dispersion.png"
-    shown_before = list(prev_exp.get("vdf_plot", [k for k in prev_stats]))
+    shown_before = list(prev_exp.get("vdf_plot", prev_stats))
     if png.is_file() and not set(shown_before) <= set(groups):
         shown = [k for k in shown_before if k in stats]
     else:
@@ -490,8 +493,7 @@ def dispersion_section(exp: Experiment, out: Path, previous: dict[str, Any]) -> 
         "",
         f"Box plot: {', '.join(shown)}.",
     ]
-    stats["_plot"] = shown
-    return lines, stats
+    return lines, stats, shown
 
 
 def _contact_frames(path: Path, demos: int) -> list[tuple[int, int, str]]:
@@ -615,14 +617,13 @@ def report(out: Path, data: Path, recipe: Recipe) -> Path:
         _plot_bars(exp, table, out / exp.key / "summary.png")
         exp_lines = [f"## {exp.key}: {exp.title}", "", *_md(headers, rows), "", f"Paper: {exp.paper}.", ""]
         exp_lines += [f"![{exp.key}]({exp.key}/summary.png)", ""]
-        disp_lines, disp = dispersion_section(exp, out, previous) if exp.record else ([], {})
-        plot = disp.pop("_plot", None)
+        disp_lines, disp, plot = dispersion_section(exp, out, previous) if exp.record else ([], {}, [])
         exp_lines += [ln.replace("](vdf", f"]({exp.key}/vdf") for ln in disp_lines]
         cmd = f"tools/experiments.py run {exp.key} && tools/experiments.py report"
         exp_lines += ["", f"Regenerate: `{cmd}`", ""]
         lines += exp_lines
         summary[exp.key] = {"title": exp.title, "results": table, "vdf_contact": disp, "paper": exp.paper}
-        if plot is not None:
+        if plot:
             summary[exp.key]["vdf_plot"] = plot
         (out / exp.key / "summary.md").write_text("\n".join(exp_lines) + "\n")
     sim_lines, sim = feature_similarity(out, data, recipe, previous)

@@ -267,10 +267,9 @@ class SimWorld:
                 b = int(m.jnt_bodyid[j])
                 if b != self.groot_body:
                     self.object_bodies[str(m.body(b).name)] = b
-        # the objects' free joints: linear-velocity DOF addresses (3 each) and joint ids
-        free = [int(m.body_jntadr[b]) for b in self.object_bodies.values()]
-        self._object_joints = np.array(free, dtype=np.intp)
-        self._object_lin_dofs = np.array([m.jnt_dofadr[j] + k for j in free for k in range(3)], dtype=np.intp)
+        # the objects' free joints' linear-velocity DOFs (3 each), for the runaway check
+        free = [int(m.jnt_dofadr[m.body_jntadr[b]]) for b in self.object_bodies.values()]
+        self._object_lin_dofs = np.array([d + k for d in free for k in range(3)], dtype=np.intp)
 
     # ------------------------------------------------------------------ time
     @property
@@ -317,7 +316,7 @@ class SimWorld:
         self.step_count += 1
         if self.data.time < t0:  # MuJoCo reset the state inside the step (it zeroes the time)
             self._on_divergence(t0)
-        elif self.step_count % RUNAWAY_CHECK_STEPS == 0 and self._object_lin_dofs.size:
+        elif self.divergence is None and self.step_count % RUNAWAY_CHECK_STEPS == 0 and self._object_lin_dofs.size:
             self._check_runaway(t0)
         self.gripper_force_norm = float(np.linalg.norm(self._contact_total()))
         self.arm_ctl.after_step()
@@ -339,35 +338,41 @@ class SimWorld:
         return mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or ""
 
     def _check_runaway(self, t0: float) -> None:
+        """A free object faster than :data:`RUNAWAY_SPEED` is a divergence too (MuJoCo keeps
+        its state: nothing to restore)."""
         v = self.data.qvel[self._object_lin_dofs].reshape(-1, 3)
         speed = np.sqrt(np.einsum("ij,ij->i", v, v))
         k = int(np.argmax(speed))
-        if speed[k] <= RUNAWAY_SPEED or self.divergence is not None:
-            return
-        j = int(self._object_joints[k])
-        name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_JOINT, j) or ""
-        div = Divergence(
-            time=t0, warning=RUNAWAY, index=int(self.model.jnt_dofadr[j]), joint=name, speed=float(speed[k])
-        )
-        self.divergence = div
-        log.error("sim object runaway", sim_time=round(t0, 4), joint=name, speed=round(float(speed[k]), 2))
-        self.arm_ctl.trip_protective_stop(div.describe())
+        if speed[k] > RUNAWAY_SPEED:
+            dof = int(self._object_lin_dofs[3 * k])
+            joint = self._joint_of(RUNAWAY, dof)
+            self._diverged(Divergence(time=t0, warning=RUNAWAY, index=dof, joint=joint, speed=float(speed[k])))
 
     def _on_divergence(self, t0: float) -> None:
         """MuJoCo reset the state inside the last step (a numerical blow-up: penetration, a
-        stiff contact): keep sim time continuous, record what diverged, and stop the arm with a
-        latched protective stop, as a real controller would on a state it cannot trust. The
-        episode that follows is reported as invalid (:attr:`divergence`)."""
+        stiff contact): keep sim time continuous and report what diverged."""
         self.data.time = t0 + self.timestep  # mj_resetData zeroed it
         # the reset cleared the warning counters, then counted the one that caused it
         w = self.data.warning
         name, kind = next(((n, k) for n, k in _DIVERGENCE_WARNINGS if int(w[k].number) > 0), _DIVERGENCE_WARNINGS[0])
         index = int(w[kind].lastinfo)
-        div = Divergence(time=t0, warning=name, index=index, joint=self._joint_of(name, index))
+        mujoco.mj_forward(self.model, self.data)
+        self._diverged(Divergence(time=t0, warning=name, index=index, joint=self._joint_of(name, index)))
+
+    def _diverged(self, div: Divergence) -> None:
+        """Record the episode's first divergence and stop the arm with a latched protective
+        stop, as a real controller would on a state it cannot trust. The episode that follows is
+        reported as invalid (:attr:`divergence`)."""
         if self.divergence is None:
             self.divergence = div
-        mujoco.mj_forward(self.model, self.data)
-        log.error("sim physics diverged", sim_time=round(t0, 4), warning=name, index=index, joint=div.joint)
+        log.error(
+            "sim physics diverged",
+            sim_time=round(div.time, 4),
+            warning=div.warning,
+            index=div.index,
+            joint=div.joint,
+            speed=round(div.speed, 2),
+        )
         self.arm_ctl.trip_protective_stop(div.describe())
 
     # ------------------------------------------------------------------ real time
