@@ -262,6 +262,19 @@ def eval_name(tr: Train, test: Test) -> str:
     return f"{tr.label.replace('@', '-at-')}--{test.name}"
 
 
+def recorded_episodes(path: Path) -> int:
+    """Complete episodes in the dataset at ``path`` (0 when there is none). A recording stopped
+    hard (a killed session) leaves a dataset with its metadata but fewer episodes than asked."""
+    from vista_rt.recording import RecordingError, open_dataset
+
+    if not (path / "meta").is_dir():
+        return 0
+    try:
+        return int(open_dataset(path).episode_ends.size)
+    except (RecordingError, OSError, KeyError, ValueError):
+        return 0
+
+
 def train(exp: Experiment, tr: Train, out: Path, data: Path, recipe: Recipe) -> Path:
     steps = recipe.steps
     ckpt = checkpoint_dir(out, exp, tr, recipe)
@@ -270,8 +283,10 @@ def train(exp: Experiment, tr: Train, out: Path, data: Path, recipe: Recipe) -> 
         if int(meta.get("train", {}).get("step", meta.get("step", steps))) >= steps or meta.get("complete", True):
             return ckpt
     ds = data / tr.dataset
-    if not ds.is_dir():
-        raise SystemExit(f"dataset {ds} is missing: run `tools/experiments.py datasets --data {data}` first")
+    have = recorded_episodes(ds)
+    if have < tr.demos:
+        what = "is missing" if not ds.is_dir() else f"has {have} complete episodes, {tr.demos} are needed"
+        raise SystemExit(f"dataset {ds} {what}: run `tools/experiments.py datasets --data {data}` first")
     cmd = [
         *VISTA_RT, "train", "--task", DATASETS[tr.dataset].task, "--variant", tr.variant, "--dataset", str(ds),
         "--demos", str(tr.demos), "--seed", str(recipe.seed), "--steps", str(steps), "--lr", f"{recipe.lr:g}",
@@ -664,10 +679,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     recipe = Recipe(args.steps, args.lr, args.seed, getattr(args, "threads", 2))
     if args.cmd == "datasets":
         for ds in DATASETS.values():
-            if (args.data / ds.name / "meta").is_dir():
-                print(f"{ds.name}: present")
+            path = args.data / ds.name
+            have = recorded_episodes(path)
+            if have >= ds.episodes:
+                print(f"{ds.name}: present ({have} episodes)")
                 continue
-            _run([*VISTA_RT, *ds.record_args(args.data)], args.out / "logs" / f"record-{ds.name}.log")
+            cmd = [*VISTA_RT, *ds.record_args(args.data)]
+            if path.exists():
+                # an interrupted recording: recorded again beside it, replacing it once complete
+                print(f"{ds.name}: {have} of {ds.episodes} episodes, recording it again")
+                cmd.append("--overwrite")
+            _run(cmd, args.out / "logs" / f"record-{ds.name}.log")
         return 0
     if args.cmd == "run":
         keys = list(EXPERIMENTS) if "all" in args.experiments else args.experiments

@@ -114,3 +114,25 @@ def test_the_report_keeps_what_it_cannot_recompute(exps: ModuleType, tmp_path: P
     text = exps.report(tmp_path, tmp_path / "no-data", exps.Recipe()).read_text()
     assert "previous report)" not in text.split("## Feature")[0]
     assert png.read_bytes() != b"an earlier plot"  # every method has values now: redrawn
+
+
+def test_a_recording_stopped_short_is_not_taken_for_a_dataset(exps: ModuleType, tmp_path: Path) -> None:
+    import numpy as np
+
+    from vista_rt.recording import DatasetWriter
+
+    data = tmp_path / "data"
+    killed = DatasetWriter(data / "cap-2cm")  # a session stopped before the first episode was written
+    killed.close()
+    assert (data / "cap-2cm" / "meta").is_dir()
+    assert exps.recorded_episodes(data / "cap-2cm") == 0
+    short = DatasetWriter(data / "cap-6cm")
+    for _ in range(3):
+        short.add_episode(action=np.zeros((4, 2)))
+    short.close()
+    assert exps.recorded_episodes(data / "cap-6cm") == 3
+    assert exps.recorded_episodes(data / "absent") == 0
+    exp = exps.EXPERIMENTS["cap-boundary"]
+    tr = next(t for t in exp.trains if t.dataset == "cap-6cm")
+    with pytest.raises(SystemExit, match=r"cap-6cm has 3 complete episodes, 20 are needed"):
+        exps.train(exp, tr, tmp_path / "results", data, exps.Recipe(steps=10, lr=3e-4))
