@@ -210,8 +210,69 @@ class _NullSink:
         return None
 
 
-async def run_episodes(cfg: Config, *, on_result: Any = None, frame_filter: FrameFilter | None = None) -> RunSummary:
+@dataclass
+class _Rig:
+    """What one stretch of episodes runs against: the clock, the open devices, perception,
+    policy and the safety chain. On hardware one rig serves the whole run; in simulation every
+    episode gets a new one (see :func:`run_episodes`)."""
+
+    clock: Clock
+    hal: Hal
+    world: SimWorldLike | None
+    perception: Perception
+    policy: Policy
+    guard: SafetyGuard
+    watchdog: Watchdog
+
+
+@contextlib.asynccontextmanager
+async def _open_rig(
+    cfg: Config, task: Task, seed: int, current: dict[str, Episode], policy: Policy | None
+) -> AsyncIterator[_Rig]:
+    """Open the devices (the sim built from ``seed``) and everything that acts on them;
+    ``policy``, when given, is reused (a learned policy holds no device)."""
     clock = make_clock(cfg)
+    async with open_hal(cfg.model_copy(update={"seed": seed}), clock, task) as hal:
+        world = sim_world(hal)
+        perception = make_perception(cfg, hal)
+        if policy is None:
+            policy = make_policy(cfg, hal, task)
+        g = hal.gripper
+        guard = SafetyGuard(cfg.safety, hal.arm.limits, g.width_range, g.max_speed, g.max_force)
+
+        async def stopper(level: Level, reason: str) -> None:
+            with contextlib.suppress(HalError, TimeoutError):
+                async with asyncio.timeout(cfg.runtime.watchdog.device_timeout_s):
+                    await hal.arm.stop()
+
+        def on_event(ev: Any) -> None:
+            ep = current.get("ep")
+            if ep is not None:
+                ep.on_safety_event(ev)
+
+        watchdog = Watchdog(cfg.runtime, guard, clock, stopper, on_event)
+        for dev in hal.devices():
+            watchdog.watch_device(dev.name, dev.kind)
+            dev.subscribe_faults(watchdog.on_device_fault)
+        await hal.arm.set_watchdog(cfg.runtime.watchdog.arm_watchdog_hz)
+        yield _Rig(clock, hal, world, perception, policy, guard, watchdog)
+
+
+def _holds_no_device(policy: Policy) -> bool:
+    from vista_rt.policy.learned import LearnedPolicy
+
+    return isinstance(policy, LearnedPolicy)
+
+
+async def run_episodes(cfg: Config, *, on_result: Any = None, frame_filter: FrameFilter | None = None) -> RunSummary:
+    """Run ``cfg.episodes`` episodes, episode i with seed ``cfg.seed + i``.
+
+    In simulation every episode runs in a new world: new physics at time 0, devices (and their
+    noise generators) built from the episode's seed, a new clock, perception and safety chain;
+    only a learned policy (loaded once) and the run's statistics and recorder carry over. So an
+    episode's outcome depends on its seed alone, not on the episodes run before it: seed 5005
+    run alone replays what it did as the sixth episode of a run from 5000. On hardware the
+    devices stay open for the whole run and a latched stop ends it."""
     summary = RunSummary()
     wall0 = time.perf_counter()
     recorder = None
@@ -231,74 +292,75 @@ async def run_episodes(cfg: Config, *, on_result: Any = None, frame_filter: Fram
             if not cfg.hal.is_sim:
                 raise SetupError(f"runtime.latency_file: {line} (recalibrate with tools/calibrate_latency.py)")
             log.warning("latency.mismatch", detail=line)
+    fresh = cfg.hal.is_sim
     heap = QuietHeap(summary.stats.stage(GC_STAGE))
+    current: dict[str, Episode] = {}
     try:
         async with contextlib.AsyncExitStack() as heap_scope:
             heap_scope.enter_context(heap)
-            hal = await heap_scope.enter_async_context(open_hal(cfg, clock, task))
-            world = sim_world(hal)
-            perception = make_perception(cfg, hal)
-            policy = make_policy(cfg, hal, task)
-            g = hal.gripper
-            guard = SafetyGuard(cfg.safety, hal.arm.limits, g.width_range, g.max_speed, g.max_force)
-            current: dict[str, Episode] = {}
-
-            async def stopper(level: Level, reason: str) -> None:
-                with contextlib.suppress(HalError, TimeoutError):
-                    async with asyncio.timeout(cfg.runtime.watchdog.device_timeout_s):
-                        await hal.arm.stop()
-
-            def on_event(ev: Any) -> None:
-                ep = current.get("ep")
-                if ep is not None:
-                    ep.on_safety_event(ev)
-
-            watchdog = Watchdog(cfg.runtime, guard, clock, stopper, on_event)
-            for dev in hal.devices():
-                watchdog.watch_device(dev.name, dev.kind)
-                dev.subscribe_faults(watchdog.on_device_fault)
-            await hal.arm.set_watchdog(cfg.runtime.watchdog.arm_watchdog_hz)
-            heap.freeze()  # the devices, scene and policy just loaded: out of every full collection
-            for i in range(cfg.episodes):
-                seed = cfg.seed + i
-                if world is not None:
-                    if i > 0 or watchdog.level != Level.OK:
-                        # A new simulated episode is a new world: the simulated operator re-arms
-                        # the arm and clears any latched stop.
-                        await watchdog.wait_stopped()
-                        await hal.arm.clear_protective_stop()
-                        if (watchdog.level != Level.OK or guard.tripped) and not watchdog.clear("sim-episode-reset"):
-                            raise SetupError("could not clear the previous episode's safety latch")
-                    world.reset(seed)
-                elif watchdog.level >= Level.STOP:
-                    log.error("run.latched", reason="a stop is latched; an operator must clear it before more episodes")
-                    break
-                evaluator: Evaluator | None = task.evaluator(cfg, world) if world is not None else None
-                sink: EpisodeSink = recorder.start_episode(i, {"seed": seed}) if recorder is not None else _NullSink()
-                ep = Episode(
-                    cfg,
-                    hal,
-                    clock,
-                    policy,
-                    perception,
-                    guard,
-                    watchdog,
-                    summary.stats,
-                    evaluator=evaluator,
-                    sink=sink,
-                    index=i,
-                    seed=seed,
-                    latency=latency,
-                    frame_filter=frame_filter,
-                    time_limit_s=task.time_limit_s,
-                )
-                current["ep"] = ep
-                result = await ep.run()
-                if recorder is not None:
-                    recorder.end_episode(i, _result_dict(result))
-                summary.results.append(result)
-                if on_result is not None:
-                    on_result(result)
+            rig_scope: contextlib.AsyncExitStack | None = None
+            rig: _Rig | None = None
+            kept: Policy | None = None
+            try:
+                for i in range(cfg.episodes):
+                    seed = cfg.seed + i
+                    if rig is None or fresh:
+                        if rig_scope is not None:
+                            await rig_scope.aclose()
+                            heap.refreeze()  # the previous world's cycles collected, between episodes
+                        rig_scope = contextlib.AsyncExitStack()
+                        rig = await rig_scope.enter_async_context(_open_rig(cfg, task, seed, current, kept))
+                        if _holds_no_device(rig.policy):
+                            kept = rig.policy
+                        if i == 0:
+                            heap.freeze()  # the devices, scene and policy just loaded: out of every full collection
+                    wd = rig.watchdog
+                    if rig.world is not None:
+                        if wd.level != Level.OK or rig.guard.tripped:
+                            # a stop while the new world opened: the simulated operator re-arms
+                            # the arm and clears the latch before the episode starts
+                            await wd.wait_stopped()
+                            await rig.hal.arm.clear_protective_stop()
+                            if (wd.level != Level.OK or rig.guard.tripped) and not wd.clear("sim-episode-reset"):
+                                raise SetupError("could not clear the safety latch of the new simulated world")
+                        rig.world.reset(seed)
+                    elif wd.level >= Level.STOP:
+                        log.error(
+                            "run.latched", reason="a stop is latched; an operator must clear it before more episodes"
+                        )
+                        break
+                    evaluator: Evaluator | None = task.evaluator(cfg, rig.world) if rig.world is not None else None
+                    sink: EpisodeSink = (
+                        recorder.start_episode(i, {"seed": seed}) if recorder is not None else _NullSink()
+                    )
+                    ep = Episode(
+                        cfg,
+                        rig.hal,
+                        rig.clock,
+                        rig.policy,
+                        rig.perception,
+                        rig.guard,
+                        rig.watchdog,
+                        summary.stats,
+                        evaluator=evaluator,
+                        sink=sink,
+                        index=i,
+                        seed=seed,
+                        latency=latency,
+                        frame_filter=frame_filter,
+                        time_limit_s=task.time_limit_s,
+                    )
+                    current["ep"] = ep
+                    result = await ep.run()
+                    current.pop("ep", None)
+                    if recorder is not None:
+                        recorder.end_episode(i, _result_dict(result))
+                    summary.results.append(result)
+                    if on_result is not None:
+                        on_result(result)
+            finally:
+                if rig_scope is not None:
+                    await rig_scope.aclose()
     finally:
         if recorder is not None:
             recorder.close()

@@ -493,7 +493,8 @@ class SimWorld:
     # ------------------------------------------------------------------ episode reset
     def reset(self, seed: int | None = None) -> None:
         """Episode reset: arm at home, gripper open, object re-placed (seeded noise), faults
-        cleared and the configured ones re-armed. Sim time keeps running forward."""
+        cleared and the configured ones re-armed. Sim time keeps running forward (a run of
+        episodes gives each its own world: ``vista_rt.app.run_episodes``)."""
         self._check_open()
         with self.lock:
             if seed is not None:

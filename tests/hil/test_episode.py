@@ -86,3 +86,20 @@ def test_vision_perception_is_the_default_and_the_expert_grasps_with_it(tmp_path
     assert seen and isinstance(seen[0], VisionPerception)  # a wrist camera is configured: vision
     assert res.success, res.reason
     assert res.metrics["lift_m"] > 0.04
+
+
+def test_an_episode_depends_on_its_seed_alone_not_on_the_episodes_before_it(tmp_path: Path) -> None:
+    # every simulated episode runs in a new world (physics at time 0, devices built from its
+    # seed): the second episode of a run from seed 7000 replays exactly as seed 7001 run alone
+    quiet = {"recorder__cameras": []}
+    pair = run(make_config(tmp_path / "pair", seed=7000, episodes=2, **quiet))
+    alone = run(make_config(tmp_path / "alone", seed=7001, episodes=1, **quiet))
+    second, only = pair.summary.results[1], alone.summary.results[0]
+    assert (second.seed, only.seed) == (7001, 7001)
+    assert second.metrics == only.metrics
+    assert second.sim_time_s == only.sim_time_s
+    assert pair.recording is not None and alone.recording is not None
+    a, b = pair.recording.episode(1).stream("arm"), alone.recording.episode(0).stream("arm")
+    assert a.t[0] == b.t[0] < 0.1  # the second episode's clock starts again with its world
+    assert np.array_equal(a["tcp_pose"], b["tcp_pose"])
+    assert np.array_equal(a.t, b.t)

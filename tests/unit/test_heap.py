@@ -1,4 +1,5 @@
-"""QuietHeap: collections during a run scan only what the run made, and are timed."""
+"""QuietHeap: collections during a run scan only what the run made, and are timed; refreeze
+between episodes frees a closed world."""
 
 from __future__ import annotations
 
@@ -32,6 +33,15 @@ _OWNER = textwrap.dedent(
         assert gc.get_freeze_count() >= frozen + len(loaded)
         gc.collect()
         assert stats.count >= 1, "the collection was not timed"
+        # an episode's world, frozen with the rest, then closed: refreeze frees its cycles
+        world = [Node() for _ in range(300)]
+        heap.freeze()
+        timed = stats.count
+        del world
+        before = gc.get_freeze_count()
+        heap.refreeze()
+        assert gc.get_freeze_count() <= before - 300, (before, gc.get_freeze_count())
+        assert stats.count == timed, "the collection between episodes was timed as a pause"
     assert gc.get_freeze_count() == 0, "the frozen heap leaked past the block"
     n = stats.count
     gc.collect()

@@ -7,7 +7,9 @@ M objects was measured at 100-400 ms on the 2-core CI machine, several missed 20
 (``gc.freeze``: never scanned again), and freezes again, without a collection, once the devices
 and the policy are loaded. A collection during an episode then scans only what the episodes made.
 Every collection while it is active is timed into a latency stage, so a pause that still
-happens shows in the run's figures rather than as unexplained lateness.
+happens shows in the run's figures rather than as unexplained lateness. Between simulated
+episodes (each a new world) :meth:`QuietHeap.refreeze` collects the closed world's cycles once,
+untimed: no episode is running then.
 """
 
 from __future__ import annotations
@@ -30,8 +32,11 @@ class QuietHeap:
         self.stats = stats
         self._started = 0.0
         self._owner = False  # whether this block froze a heap nobody had frozen before it
+        self._between = False  # a collection between episodes: not a pause of the control loop
 
     def _timer(self, phase: str, info: dict[str, Any]) -> None:
+        if self._between:
+            return
         if phase == "start":
             self._started = time.perf_counter()
         elif self._started:
@@ -41,6 +46,19 @@ class QuietHeap:
 
     def freeze(self) -> None:
         """Move every object alive now out of the collector's reach (no collection: no pause)."""
+        gc.freeze()
+
+    def refreeze(self) -> None:
+        """Between episodes: collect what was frozen and has become garbage since (a closed
+        simulated world's reference cycles), then freeze what is alive again. One full
+        collection, at a moment nothing runs on a deadline."""
+        if self._owner:
+            self._between = True
+            try:
+                gc.unfreeze()
+                gc.collect()
+            finally:
+                self._between = False
         gc.freeze()
 
     def __enter__(self) -> QuietHeap:
