@@ -298,69 +298,60 @@ async def run_episodes(cfg: Config, *, on_result: Any = None, frame_filter: Fram
     try:
         async with contextlib.AsyncExitStack() as heap_scope:
             heap_scope.enter_context(heap)
-            rig_scope: contextlib.AsyncExitStack | None = None
+            # holds the open rig; closed before the next one opens, and at the end (before the heap)
+            rig_scope = await heap_scope.enter_async_context(contextlib.AsyncExitStack())
             rig: _Rig | None = None
             kept: Policy | None = None
-            try:
-                for i in range(cfg.episodes):
-                    seed = cfg.seed + i
-                    if rig is None or fresh:
-                        if rig_scope is not None:
-                            await rig_scope.aclose()
-                            heap.refreeze()  # the previous world's cycles collected, between episodes
-                        rig_scope = contextlib.AsyncExitStack()
-                        rig = await rig_scope.enter_async_context(_open_rig(cfg, task, seed, current, kept))
-                        if _holds_no_device(rig.policy):
-                            kept = rig.policy
-                        if i == 0:
-                            heap.freeze()  # the devices, scene and policy just loaded: out of every full collection
-                    wd = rig.watchdog
-                    if rig.world is not None:
-                        if wd.level != Level.OK or rig.guard.tripped:
-                            # a stop while the new world opened: the simulated operator re-arms
-                            # the arm and clears the latch before the episode starts
-                            await wd.wait_stopped()
-                            await rig.hal.arm.clear_protective_stop()
-                            if (wd.level != Level.OK or rig.guard.tripped) and not wd.clear("sim-episode-reset"):
-                                raise SetupError("could not clear the safety latch of the new simulated world")
-                        rig.world.reset(seed)
-                    elif wd.level >= Level.STOP:
-                        log.error(
-                            "run.latched", reason="a stop is latched; an operator must clear it before more episodes"
-                        )
-                        break
-                    evaluator: Evaluator | None = task.evaluator(cfg, rig.world) if rig.world is not None else None
-                    sink: EpisodeSink = (
-                        recorder.start_episode(i, {"seed": seed}) if recorder is not None else _NullSink()
-                    )
-                    ep = Episode(
-                        cfg,
-                        rig.hal,
-                        rig.clock,
-                        rig.policy,
-                        rig.perception,
-                        rig.guard,
-                        rig.watchdog,
-                        summary.stats,
-                        evaluator=evaluator,
-                        sink=sink,
-                        index=i,
-                        seed=seed,
-                        latency=latency,
-                        frame_filter=frame_filter,
-                        time_limit_s=task.time_limit_s,
-                    )
-                    current["ep"] = ep
-                    result = await ep.run()
-                    current.pop("ep", None)
-                    if recorder is not None:
-                        recorder.end_episode(i, _result_dict(result))
-                    summary.results.append(result)
-                    if on_result is not None:
-                        on_result(result)
-            finally:
-                if rig_scope is not None:
-                    await rig_scope.aclose()
+            for i in range(cfg.episodes):
+                seed = cfg.seed + i
+                if rig is None or fresh:
+                    if rig is not None:
+                        await rig_scope.aclose()
+                        heap.refreeze()  # the previous world's cycles collected, between episodes
+                    rig = await rig_scope.enter_async_context(_open_rig(cfg, task, seed, current, kept))
+                    if _holds_no_device(rig.policy):
+                        kept = rig.policy
+                    heap.freeze()  # the devices, scene and policy just loaded: out of every full collection
+                wd = rig.watchdog
+                if rig.world is not None:
+                    if wd.level != Level.OK or rig.guard.tripped:
+                        # a stop while the new world opened: the simulated operator re-arms
+                        # the arm and clears the latch before the episode starts
+                        await wd.wait_stopped()
+                        await rig.hal.arm.clear_protective_stop()
+                        if (wd.level != Level.OK or rig.guard.tripped) and not wd.clear("sim-episode-reset"):
+                            raise SetupError("could not clear the safety latch of the new simulated world")
+                    rig.world.reset(seed)
+                elif wd.level >= Level.STOP:
+                    log.error("run.latched", reason="a stop is latched; an operator must clear it before more episodes")
+                    break
+                evaluator: Evaluator | None = task.evaluator(cfg, rig.world) if rig.world is not None else None
+                sink: EpisodeSink = recorder.start_episode(i, {"seed": seed}) if recorder is not None else _NullSink()
+                ep = Episode(
+                    cfg,
+                    rig.hal,
+                    rig.clock,
+                    rig.policy,
+                    rig.perception,
+                    rig.guard,
+                    rig.watchdog,
+                    summary.stats,
+                    evaluator=evaluator,
+                    sink=sink,
+                    index=i,
+                    seed=seed,
+                    latency=latency,
+                    frame_filter=frame_filter,
+                    time_limit_s=task.time_limit_s,
+                )
+                current["ep"] = ep
+                result = await ep.run()
+                current.pop("ep", None)
+                if recorder is not None:
+                    recorder.end_episode(i, _result_dict(result))
+                summary.results.append(result)
+                if on_result is not None:
+                    on_result(result)
     finally:
         if recorder is not None:
             recorder.close()
