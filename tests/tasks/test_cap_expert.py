@@ -28,7 +28,7 @@ from vista_rt.config import Config
 from vista_rt.policy.base import ActionChunk, CameraView, Observation, Policy
 from vista_rt.policy.cap_expert import CapExpert, CapExpertParams, Deformation, Phase, yaw_rotvec
 from vista_rt.runtime.service import EpisodeResult
-from vista_rt.tasks.cap import CapOptions, CapScene
+from vista_rt.tasks.cap import CapOptions, CapScene, detached_reason
 
 HOME = np.array([0.0, -0.30, 0.25, math.pi, 0.0, 0.0])
 
@@ -159,6 +159,14 @@ def test_expert_unscrews_the_cap_without_dislocating_the_bottle(variant: str, se
     assert r.metrics["dislocated"] == 0.0
     assert r.metrics["rotation_deg"] >= 360.0
     assert r.metrics["cap_lift_m"] > 0.02  # lifted clear off the neck
+    assert "lifted" in r.reason, r.reason
+
+
+def test_a_detached_cap_below_its_seat_reads_dropped_not_lifted() -> None:
+    assert detached_reason(372.4, 0.031) == "cap unscrewed (372 deg) and lifted 3.1 cm"
+    assert detached_reason(365.0, 0.0) == "cap unscrewed (365 deg) and lifted 0.0 cm"
+    # a cap let go off the thread falls past the neck: a negative height reads as a drop
+    assert detached_reason(361.0, -0.108) == "cap unscrewed (361 deg) and dropped 10.8 cm below its seat"
 
 
 class _LiftTooEarly:

@@ -566,9 +566,7 @@ class CapEvaluator:
             return EpisodeOutcome(False, self.dislocation_reason, metrics, info)
         if st.detached:
             metrics["success"] = 1.0
-            return EpisodeOutcome(
-                True, f"cap unscrewed ({rot_deg:.0f} deg) and lifted {cap_above_seat * 100:.1f} cm", metrics, info
-            )
+            return EpisodeOutcome(True, detached_reason(rot_deg, cap_above_seat), metrics, info)
         progress = f"rotated {rot_deg:.0f} deg of {required_deg:.0f} deg"
         if not chunk_done:
             return EpisodeOutcome(False, f"{reason}: cap {progress}", metrics, info)
@@ -577,6 +575,14 @@ class CapEvaluator:
         if not st.broken_loose:
             return EpisodeOutcome(False, f"cap never broke loose: {progress}", metrics, info)
         return EpisodeOutcome(False, f"cap slipped: {progress}", metrics, info)
+
+
+def detached_reason(rot_deg: float, cap_above_seat_m: float) -> str:
+    """The outcome text of a success: how far the cap turned and where it ended, above its seat
+    (still held, lifted clear of the neck) or below it (let go off the thread and fallen)."""
+    if cap_above_seat_m >= 0.0:
+        return f"cap unscrewed ({rot_deg:.0f} deg) and lifted {cap_above_seat_m * 100:.1f} cm"
+    return f"cap unscrewed ({rot_deg:.0f} deg) and dropped {-cap_above_seat_m * 100:.1f} cm below its seat"
 
 
 class CapUnscrewingTask:
