@@ -14,8 +14,9 @@ is found on disk and skipped):
 10, the paper's, and 40 for the model-size reference),
 ``--steps`` and ``--lr`` (the training recipe, by default ``vista-rt train``'s: 6000 steps at
 3e-4). Checkpoints are named by recipe, and an evaluation is redone when the checkpoint it was
-made with is not the one the recipe names. Evaluation uses the simulator's oracle VDF, the
-perception the datasets were recorded with, so that a comparison isolates the policy.
+made with is not the one the recipe names or has been trained again since. Evaluation uses the
+simulator's oracle VDF, the perception the datasets were recorded with, so that a comparison
+isolates the policy.
 ``report`` also computes the VDF dispersion during contact per method (from the evaluation
 recordings' perception streams) and the feature cosine-similarity analysis (from the trained
 checkpoints on dataset frames).
@@ -37,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from vista_rt.learning.train_cli import DEFAULT_LR, DEFAULT_STEPS
+from vista_rt.learning.train_cli import DEFAULT_LR, DEFAULT_STEPS, PRESETS
 from vista_rt.policy.variants import get_variant
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,7 +85,7 @@ class Train:
     variant: str
     dataset: str
     demos: int = 20
-    preset: str = "fast"  # model size (vista-rt train --preset); "simple-dp3": the paper's reference size
+    preset: str = "fast"  # model size (vista-rt train --preset): "fast", "mid", "simple-dp3" (the reference)
 
 
 @dataclass(frozen=True)
@@ -183,11 +184,13 @@ EXPERIMENTS = {
         ),
         Experiment(
             "reference",
-            "Inference size: vista at the shipped size (UNet 64/128/256, 5 DDIM steps) against the same policy at "
-            "the Simple DP3 reference size (128/256/384, 10 DDIM steps), same data and recipe",
+            "Inference size: vista at the shipped size (UNet 64/128/256, 5 DDIM steps) and a middle size "
+            "(96/192/320, 5 DDIM steps) against the same policy at the Simple DP3 reference size (128/256/384, "
+            "10 DDIM steps), same data and recipe",
             "grasping",
             (
                 Train("vista", "vista", "grasping-multi"),
+                Train("vista-mid", "vista", "grasping-multi", preset="mid"),
                 Train("vista-simple-dp3", "vista", "grasping-multi", preset="simple-dp3"),
             ),
             (Test("seen", "seen"),),
@@ -297,14 +300,26 @@ def train(exp: Experiment, tr: Train, out: Path, data: Path, recipe: Recipe) -> 
     return ckpt
 
 
+def evaluation_is_current(res: Path, ckpt: Path, trials: int) -> bool:
+    """Whether ``res`` (a ``vista-rt eval`` results.json) is a finished evaluation of at least
+    ``trials`` episodes made with the checkpoint in ``ckpt`` as it is now: same checkpoint name,
+    and not older than its weights (a checkpoint trained again under the same name, after its
+    directory was removed, makes the evaluation stale)."""
+    done = _load(res)
+    if done is None:
+        return False
+    same = str(done.get("policy", "")).endswith(f"({ckpt.name})")
+    if not (done.get("complete") and int(done.get("episodes", 0)) >= trials and same):
+        return False
+    weights = [p.stat().st_mtime for p in ckpt.glob("*.safetensors")]
+    return not weights or res.stat().st_mtime >= max(weights)
+
+
 def evaluate(exp: Experiment, tr: Train, test: Test, ckpt: Path, out: Path, trials: int) -> Path:
     name = eval_name(tr, test)
     res = out / exp.key / name / "results.json"
-    if res.is_file():
-        done = json.loads(res.read_text())
-        same = str(done.get("policy", "")).endswith(f"({ckpt.name})")
-        if done.get("complete") and int(done.get("episodes", 0)) >= trials and same:
-            return res
+    if evaluation_is_current(res, ckpt, trials):
+        return res
     cmd = [
         *VISTA_RT, "--log-level", "warning", "--set", "perception.mode=oracle",
         "--set", f"policy.checkpoint={ckpt}",
@@ -358,7 +373,7 @@ def _recipe_of(res: dict[str, Any]) -> str:
             steps = part[1:]
         elif part.startswith("lr"):
             lr = f"{float(part[2:]):.0e}"
-    size = ", simple-dp3 size" if "-simple-dp3-" in name else ""
+    size = next((f", {p} size" for p in PRESETS if p != "fast" and f"-{p}-" in name), "")
     return f"{steps} @ {lr}{size}"
 
 

@@ -136,3 +136,40 @@ def test_a_recording_stopped_short_is_not_taken_for_a_dataset(exps: ModuleType, 
     tr = next(t for t in exp.trains if t.dataset == "cap-6cm")
     with pytest.raises(SystemExit, match=r"cap-6cm has 3 complete episodes, 20 are needed"):
         exps.train(exp, tr, tmp_path / "results", data, exps.Recipe(steps=10, lr=3e-4))
+
+
+def test_an_evaluation_is_redone_when_its_checkpoint_was_trained_again(exps: ModuleType, tmp_path: Path) -> None:
+    import os
+
+    ckpt = tmp_path / "checkpoints" / "grasping-grasping-multi-vista-d20-s6000-lr0.0003"
+    res = tmp_path / "reference" / "vista--seen" / "results.json"
+    res.parent.mkdir(parents=True)
+    done = {"complete": True, "episodes": 40, "policy": f"vista ({ckpt.name})"}
+    res.write_text(json.dumps(done))
+    assert exps.evaluation_is_current(res, ckpt, 40)  # no checkpoint on disk: the name decides
+    assert not exps.evaluation_is_current(res, ckpt, 41)  # too few episodes
+    assert not exps.evaluation_is_current(res, ckpt.with_name("other"), 40)  # another checkpoint
+    ckpt.mkdir(parents=True)
+    weights = ckpt / "grasping-vista.safetensors"
+    weights.write_bytes(b"w")
+    os.utime(weights, (1000.0, 1000.0))
+    os.utime(res, (2000.0, 2000.0))
+    assert exps.evaluation_is_current(res, ckpt, 40)  # evaluated after the training
+    os.utime(weights, (3000.0, 3000.0))
+    assert not exps.evaluation_is_current(res, ckpt, 40)  # the checkpoint was trained again since
+    res.write_text(json.dumps({**done, "complete": False}))
+    os.utime(res, (4000.0, 4000.0))
+    assert not exps.evaluation_is_current(res, ckpt, 40)  # an interrupted evaluation
+    res.write_text("{not json")
+    assert not exps.evaluation_is_current(res, ckpt, 40)
+    assert not exps.evaluation_is_current(tmp_path / "absent.json", ckpt, 40)
+
+
+def test_the_report_names_the_model_size_of_each_checkpoint(exps: ModuleType) -> None:
+    def recipe(ckpt: str) -> str:
+        return str(exps._recipe_of({"policy": f"vista ({ckpt})"}))
+
+    assert recipe("grasping-grasping-multi-vista-d20-s6000-lr0.0003") == "6000 @ 3e-04"
+    assert recipe("grasping-grasping-multi-vista-mid-d20-s6000-lr0.0003") == "6000 @ 3e-04, mid size"
+    assert recipe("grasping-grasping-multi-vista-simple-dp3-d20-s6000-lr0.0003") == "6000 @ 3e-04, simple-dp3 size"
+    assert recipe("grasping-grasping-multi-dp3-wrist-d20-s2000") == "2000 @ 1e-04"

@@ -32,7 +32,7 @@ TASKS = ("grasping", "cap-unscrewing", "calligraphy")
 DEFAULT_STEPS = 6000
 DEFAULT_LR = 3e-4
 DEFAULT_BATCH = 32
-PRESETS = ("fast", "simple-dp3")  # = vista_rt.policy.model.PRESETS (tested; kept here so --help needs no torch)
+PRESETS = ("fast", "mid", "simple-dp3")  # = vista_rt.policy.model.PRESETS (tested; kept here so --help needs no torch)
 
 
 def add_train_parser(subparsers: Any, **parser_kwargs: Any) -> argparse.ArgumentParser:

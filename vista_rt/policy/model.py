@@ -105,9 +105,11 @@ class ModelConfig:
         return ModelConfig(**kw)
 
 
-# Inference-size presets; "simple-dp3" is the reference setting of the paper's DP3 baseline.
+# Inference-size presets; "simple-dp3" is the reference setting of the paper's DP3 baseline,
+# "mid" a UNet between it and "fast" at fast's 5 DDIM steps (the model-size experiment).
 PRESETS: dict[str, dict[str, Any]] = {
     "fast": {},
+    "mid": {"down_dims": (96, 192, 320)},
     "simple-dp3": {"down_dims": (128, 256, 384), "step_embed_dim": 128, "num_inference_steps": 10},
 }
 
