@@ -124,8 +124,15 @@ def test_a_hung_inference_in_lockstep_stops_the_arm(tmp_path: Path, monkeypatch:
 
 @pytest.mark.slow
 def test_a_hung_inference_in_realtime_stops_the_arm_once_the_chunk_runs_out(tmp_path: Path) -> None:
-    relaxed = {**REALTIME_HEADROOM, "runtime__watchdog__enforce_budgets": "always"}
-    relaxed |= {f"runtime__budgets__{s}": 0.045 for s in ("camera", "perception", "command")}
+    # budgets enforced, the other stages' as loose as a tick allows and ten overruns in a row
+    # before a stop: a slow CI minute (camera stage 45-60 ms for a dozen ticks) must not trip
+    # them first, while the starved policy stage overruns every tick once the chunk runs out
+    relaxed = {
+        **REALTIME_HEADROOM,
+        "runtime__watchdog__enforce_budgets": "always",
+        "runtime__watchdog__overruns_before_stop": 10,
+    }
+    relaxed |= {f"runtime__budgets__{s}": 0.049 for s in ("camera", "perception", "command")}
     r = run(make_config(tmp_path, task__time_limit_s=3.0, **relaxed), learned(delay_s=2.5))
     assert r.result.level == Level.STOP
     ev = r.first_event(Level.STOP)
