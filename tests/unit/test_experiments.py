@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import sys
 from pathlib import Path
 from types import ModuleType
@@ -139,8 +140,6 @@ def test_a_recording_stopped_short_is_not_taken_for_a_dataset(exps: ModuleType, 
 
 
 def test_an_evaluation_is_redone_when_its_checkpoint_was_trained_again(exps: ModuleType, tmp_path: Path) -> None:
-    import os
-
     ckpt = tmp_path / "checkpoints" / "grasping-grasping-multi-vista-d20-s6000-lr0.0003"
     res = tmp_path / "reference" / "vista--seen" / "results.json"
     res.parent.mkdir(parents=True)
