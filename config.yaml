@@ -148,6 +148,8 @@ policy:
                                    # expert; scripted-grasp; or a learned variant (vista, dp3, dp3-wrist, ...)
   checkpoint: null                 # learned variants: checkpoint (.json/.safetensors); null: the task's shipped one
   threads: 2                       # torch threads for learned-policy inference
+  compile: false                   # learned: UNet step through torch.compile (C++ compiler; ~1 min at first load, then cached)
+  inference_steps: null            # learned: DDIM steps per chunk; null: the checkpoint's
   replan_lead: null                # next inference starts with this many actions left; null: ceil(p99 / period) + 1
   lockstep_latency_s: 0.0          # s, lockstep only: virtual inference time (the clock holds while it computes)
   n_obs_steps: 2                   # observation window length (ticks)

@@ -178,7 +178,7 @@ def _learned(cfg: Config, variant: str | None, path: Path) -> Policy:
 
     try:
         return load_learned_policy(cfg, variant, path)
-    except ValueError as exc:  # CheckpointError (a ValueError) and shape checks: one line
+    except (ValueError, RuntimeError) as exc:  # CheckpointError (a ValueError), shape checks, policy.compile
         raise SetupError(" ".join(str(exc).split())) from exc
 
 

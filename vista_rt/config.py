@@ -147,6 +147,12 @@ class PolicyConfig(StrictModel):
     name: str = "auto"
     checkpoint: Path | None = None  # learned variants: checkpoint path; None: the task's shipped one
     threads: Annotated[int, Field(ge=1, le=64)] = 2  # torch threads for learned-policy inference
+    # learned policies: the UNet's denoising step through torch.compile (Inductor, needs a C++
+    # compiler); compiled and warmed up when the policy loads (about a minute the first time,
+    # seconds from Inductor's on-disk cache after that)
+    compile: bool = False
+    # learned policies: DDIM steps per chunk; None: the checkpoint's (its model config's)
+    inference_steps: Annotated[int, Field(ge=1, le=1000)] | None = None
     # start the next inference when the current chunk has at most this many actions left;
     # None: automatic, ceil(inference p99 / period) + 1 (lockstep: lockstep_latency_s instead of p99)
     replan_lead: Annotated[int, Field(ge=1, le=64)] | None = None

@@ -23,7 +23,7 @@ from vista_rt.learning.checkpoint import CheckpointMeta, save_checkpoint
 from vista_rt.learning.normaliser import FieldStats
 from vista_rt.policy import learned
 from vista_rt.policy.learned import LearnedPolicy
-from vista_rt.policy.model import ModelConfig, PolicyModel
+from vista_rt.policy.model import ModelConfig, PolicyModel, example_obs
 from vista_rt.policy.variants import get_variant
 from vista_rt.runtime.clock import LockstepClock
 from vista_rt.tasks.base import get_task
@@ -125,6 +125,31 @@ def test_mismatching_checkpoints_are_refused_with_one_line(ckpt: Path, tmp_path:
     Path(str(broken) + ".safetensors").write_bytes(b"not a safetensors file")
     with pytest.raises(app.SetupError, match="corrupt weights file"):
         app.make_policy(cfg_with(name="vista", checkpoint=str(broken) + ".json"), hal, task)
+
+
+def test_inference_steps_and_compile_from_the_config(ckpt: Path, hal: Hal) -> None:
+    task = get_task("grasping")
+    p = app.make_policy(cfg_with(name="vista", checkpoint=str(ckpt), inference_steps=2), hal, task)
+    assert isinstance(p, LearnedPolicy)
+    model = p.model
+    assert isinstance(model, PolicyModel) and model.config.num_inference_steps == 2 and not model.compile_inference
+    too_many = r"policy\.inference_steps = 101: the model has 100 diffusion timesteps, steps must be 1\.\.100"
+    with pytest.raises(app.SetupError, match=too_many):
+        app.make_policy(cfg_with(name="vista", checkpoint=str(ckpt), inference_steps=101), hal, task)
+    # compiled and warmed up at load: the first chunk does not wait for the compiler
+    q = app.make_policy(cfg_with(name="vista", checkpoint=str(ckpt), compile=True), hal, task)
+    assert isinstance(q, LearnedPolicy)
+    compiled = q.model
+    assert isinstance(compiled, PolicyModel) and compiled.compile_inference
+    packed = compiled.packed_unet()
+    assert packed.compiled
+    from torch._dynamo.utils import counters
+
+    frames = dict(counters["frames"])
+    with torch.inference_mode():
+        compiled.predict_action(example_obs(compiled), generator=torch.Generator().manual_seed(0))
+    assert dict(counters["frames"]) == frames  # nothing left to compile for the first real chunk
+    assert compiled.packed_unet() is packed
 
 
 def test_unknown_names_and_missing_checkpoints(hal: Hal, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -333,9 +333,51 @@ def load_learned_policy(cfg: Config, variant: str | None, path: Path) -> Learned
     read_meta(path).check_against(cfg, variant)  # before building the model: a cheap, clear refusal
     set_torch_threads(cfg.policy.threads)
     model, meta = load_checkpoint(path)
+    if cfg.policy.inference_steps is not None:
+        set_inference_steps(model, cfg.policy.inference_steps)
     settings = settings_for(model, meta.convert, cfg)
+    if cfg.policy.compile:
+        compile_for_inference(model)
     log.info("policy.learned", variant=meta.variant, task=meta.task, checkpoint=str(meta.path))
     return LearnedPolicy(model, settings, name=meta.variant)
+
+
+def set_inference_steps(model: Any, steps: int) -> None:
+    """Sample ``model``'s chunks with ``steps`` DDIM steps (``policy.inference_steps``); more
+    than the model's training timesteps is a one-line ValueError naming the key."""
+    from dataclasses import replace
+
+    limit = int(model.config.num_train_timesteps)
+    if not 1 <= steps <= limit:
+        raise ValueError(
+            f"policy.inference_steps = {steps}: the model has {limit} diffusion timesteps, steps must be 1..{limit}"
+        )
+    model.config = replace(model.config, num_inference_steps=steps)
+    log.info("policy.inference_steps", steps=steps)
+
+
+def compile_for_inference(model: Any) -> float:
+    """Switch ``model`` (a :class:`vista_rt.policy.model.PolicyModel`) to its compiled UNet step
+    and compile it now, with one batch-1 inference, so that no episode's first chunk waits for
+    the compiler; returns the seconds it took. A missing C++ compiler or an Inductor failure is
+    a one-line RuntimeError."""
+    import torch
+
+    from vista_rt.policy.model import example_obs
+
+    log.info("policy.compile", status="compiling the UNet step (about a minute the first time)")
+    t0 = time.monotonic()
+    model.compile_inference = True
+    try:
+        with torch.inference_mode():
+            model.predict_action(example_obs(model), generator=torch.Generator().manual_seed(0))
+    except Exception as exc:
+        model.compile_inference = False
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise RuntimeError(f"policy.compile: torch.compile of the UNet step failed: {first}") from exc
+    seconds = time.monotonic() - t0
+    log.info("policy.compile", status="ready", s=round(seconds, 1))
+    return seconds
 
 
 _CONVERT_KEYS = ("points", "wrist_points", "color", "crop_lo", "crop_hi", "wrist_crop_lo", "wrist_crop_hi")

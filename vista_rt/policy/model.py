@@ -30,7 +30,7 @@ from vista_rt.policy.nets.ddim import DDIMScheduler
 from vista_rt.policy.nets.deformation import VDF_CHANNELS, EnergyGate, FlatMLPEncoder, SpatioTemporalEncoder
 from vista_rt.policy.nets.encoders import PointEncoder, StateEncoder
 from vista_rt.policy.nets.tactile import TactileEncoder
-from vista_rt.policy.nets.unet import ConditionalUnet1D
+from vista_rt.policy.nets.unet import ConditionalUnet1D, PackedUnet
 from vista_rt.policy.variants import VariantSpec
 
 ACTION_DIM = 7
@@ -179,6 +179,25 @@ class PolicyModel(nn.Module):
         self.unet = ConditionalUnet1D(ACTION_DIM, cond_dim, c.down_dims, c.step_embed_dim, c.kernel_size, c.n_groups)
         self.scheduler = DDIMScheduler(c.num_train_timesteps, clip_sample=True)
         self.normaliser = Normaliser(normaliser_fields(spec, config))
+        self.compile_inference = False  # predict_action's UNet step through torch.compile
+        self._packed: tuple[tuple[object, ...], PackedUnet] | None = None
+
+    # ------------------------------------------------------------------ inference form
+
+    def __getstate__(self) -> dict[str, Any]:
+        # copies (the EMA's deepcopy) build their own inference form on their own parameters
+        state = dict(super().__getstate__())  # type: ignore[no-untyped-call]
+        state["_packed"] = None
+        return state
+
+    def packed_unet(self) -> PackedUnet:
+        """The UNet's inference form (:class:`~vista_rt.policy.nets.unet.PackedUnet`), rebuilt
+        when a parameter was replaced (``to``, ``load_state_dict`` with ``assign``) or
+        :attr:`compile_inference` changed; in-place updates (optimiser, EMA) it sees as they are."""
+        key = (self.compile_inference, *(p.data_ptr() for p in self.unet.parameters()))
+        if self._packed is None or self._packed[0] != key:
+            self._packed = (key, PackedUnet(self.unet, compiled=self.compile_inference))
+        return self._packed[1]
 
     # ------------------------------------------------------------------ meta
 
@@ -294,13 +313,16 @@ class PolicyModel(nn.Module):
     @torch.no_grad()
     def predict_action(self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
         """(B, horizon, 7) actions in physical units: the encoders run once, then
-        ``num_inference_steps`` DDIM steps from Gaussian noise drawn from ``generator``."""
+        ``num_inference_steps`` DDIM steps from Gaussian noise drawn from ``generator``; the UNet in
+        its inference form (FiLM once per chunk, convolutions as products; compiled when
+        :attr:`compile_inference`)."""
         cond = self.encode(obs)
         n = self.config.num_inference_steps
         x = _randn((cond.shape[0], self.config.horizon, ACTION_DIM), generator, cond.device)
-        for t in self.scheduler.timesteps(n):
-            tt = torch.full((1,), t, dtype=torch.long, device=cond.device)
-            x = self.scheduler.step(self.unet(x, tt, cond), t, x, n)
+        timesteps = self.scheduler.timesteps(n)
+        denoise = self.packed_unet().chunk(cond, timesteps)
+        for k, t in enumerate(timesteps):
+            x = self.scheduler.step(denoise(x, k), t, x, n)
         return self.normaliser.unnormalise("action", x)
 
 
