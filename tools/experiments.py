@@ -11,7 +11,7 @@ is found on disk and skipped):
     tools/experiments.py report                    # tables (JSON + Markdown) and plots under results/
 
 ``run`` takes ``--trials`` (episodes per configuration; by default the experiment's own count:
-10, the paper's, and 40 for the model-size reference),
+10, the paper's, 40 for the model-size reference and 80 for its extension on seeds 5040..),
 ``--steps`` and ``--lr`` (the training recipe, by default ``vista-rt train``'s: 6000 steps at
 3e-4). Checkpoints are named by recipe, and an evaluation is redone when the checkpoint it was
 made with is not the one the recipe names or has been trained again since. Evaluation uses the
@@ -86,6 +86,9 @@ class Train:
     dataset: str
     demos: int = 20
     preset: str = "fast"  # model size (vista-rt train --preset): "fast", "mid", "simple-dp3" (the reference)
+    # config overrides for the evaluation only (--set KEY=VALUE), e.g. the DDIM step count; rows
+    # that differ only here share one checkpoint
+    inference: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,15 @@ class Experiment:
     metrics: tuple[str, ...] = ("SR",)
     record: bool = False  # keep the episodes' perception streams (VDF dispersion analysis)
     trials: int = 10  # episodes per configuration unless ``run --trials`` says otherwise
+    seed: int = SEED  # first episode's seed (episode i: seed + i), the same for every method
+
+
+# the reference-size weights at 3 DDIM steps with the UNet step compiled: the shipped grasping
+# checkpoint's setting (vista_rt/policy/checkpoints/grasping-vista.*, policy.compile: true)
+REFERENCE_SIZE_3_STEPS = Train(
+    "vista-simple-dp3-3steps", "vista", "grasping-multi", preset="simple-dp3",
+    inference=("policy.inference_steps=3", "policy.compile=true"),
+)  # fmt: skip
 
 
 def _trains(dataset: str, variants: Sequence[str], demos: int = 20) -> tuple[Train, ...]:
@@ -184,20 +196,34 @@ EXPERIMENTS = {
         ),
         Experiment(
             "reference",
-            "Inference size: vista at the shipped size (UNet 64/128/256, 5 DDIM steps) and a middle size "
-            "(96/192/320, 5 DDIM steps) against the same policy at the Simple DP3 reference size (128/256/384, "
-            "10 DDIM steps), same data and recipe",
+            "Inference size: vista at the default training size (UNet 64/128/256, 5 DDIM steps), a middle size "
+            "(96/192/320, 5 DDIM steps) and the Simple DP3 size at 3 DDIM steps with the compiled UNet step (the "
+            "shipped grasping setting) against the reference setting: the Simple DP3 size (128/256/384) at 10 DDIM "
+            "steps; same data and recipe",
             "grasping",
             (
                 Train("vista", "vista", "grasping-multi"),
                 Train("vista-mid", "vista", "grasping-multi", preset="mid"),
                 Train("vista-simple-dp3", "vista", "grasping-multi", preset="simple-dp3"),
+                REFERENCE_SIZE_3_STEPS,
             ),
             (Test("seen", "seen"),),
             "(not in the paper) the issue's goal: p50 <= 40 ms / p99 <= 50 ms at a success rate no lower than with "
             "the reference setting",
             ("SR", "FR", "damage"),
             trials=40,  # a success-rate comparison between two sizes of one policy needs more than 10
+        ),
+        Experiment(
+            "reference-more",
+            "Inference setting on 80 more seeds (5040-5119): the reference-size vista at 3 DDIM steps with the "
+            "compiled UNet step (the shipped grasping setting) against the reference setting (10 DDIM steps)",
+            "grasping",
+            (Train("vista-simple-dp3", "vista", "grasping-multi", preset="simple-dp3"), REFERENCE_SIZE_3_STEPS),
+            (Test("seen", "seen"),),
+            "(not in the paper) the reference experiment's comparison on a larger sample",
+            ("SR", "FR", "damage"),
+            trials=80,
+            seed=SEED + 40,
         ),
         Experiment(
             "robustness",
@@ -324,6 +350,8 @@ def evaluate(exp: Experiment, tr: Train, test: Test, ckpt: Path, out: Path, tria
         *VISTA_RT, "--log-level", "warning", "--set", "perception.mode=oracle",
         "--set", f"policy.checkpoint={ckpt}",
     ]  # fmt: skip
+    for override in tr.inference:
+        cmd += ["--set", override]
     spec = get_variant(tr.variant)
     # The wrist camera stays configured for every variant, read or not: its body and bracket are
     # part of the simulated gripper, seen in the global cloud the demonstrations were recorded
@@ -332,7 +360,7 @@ def evaluate(exp: Experiment, tr: Train, test: Test, ckpt: Path, out: Path, tria
         cmd += ["--set", "hal.cameras.tactile.backend=sim"]
     cmd += [
         "eval", "--task", exp.task, "--policy", tr.variant, "--objects", test.objects, "--episodes", str(trials),
-        "--seed", str(SEED), "--out", str(out / exp.key), "--name", name, "--no-progress",
+        "--seed", str(exp.seed), "--out", str(out / exp.key), "--name", name, "--no-progress",
     ]  # fmt: skip
     if test.disturbance:
         cmd += ["--disturbance", test.disturbance]
@@ -634,7 +662,7 @@ def report(out: Path, data: Path, recipe: Recipe) -> Path:
         "",
         "Generated by `tools/experiments.py report` from the evaluation results under this directory;",
         "each configuration's `results.json` / `results.md` were written by `vista-rt eval`.",
-        f"Seeds {SEED}.. for every method (paired), oracle VDF, lockstep simulation.",
+        f"Seeds {SEED}.. for every method (paired; reference-more: {SEED + 40}..), oracle VDF, lockstep simulation.",
         "",
     ]
     summary: dict[str, Any] = {}
@@ -675,7 +703,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     r = sub.add_parser("run", help="train what is missing and evaluate")
     r.add_argument("experiments", nargs="+", choices=[*EXPERIMENTS, "all"])
     r.add_argument(
-        "--trials", type=int, default=None, help="episodes per configuration (default: the experiment's, 10 or 40)"
+        "--trials", type=int, default=None, help="episodes per configuration (default: the experiment's, 10, 40 or 80)"
     )
     r.add_argument("--only", nargs="*", default=None, metavar="LABEL", help="only these methods")
     r.add_argument("--threads", type=int, default=2, help="torch threads per training run (default 2)")

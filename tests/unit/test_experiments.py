@@ -12,6 +12,8 @@ from types import ModuleType
 
 import pytest
 
+from vista_rt.config import Config
+from vista_rt.configio import apply_override, parse_override
 from vista_rt.evaluation import parse_objects
 from vista_rt.policy.variants import VARIANTS
 from vista_rt.tasks.base import get_task, resolve_variants
@@ -40,6 +42,10 @@ def test_every_experiment_names_real_variants_datasets_objects_and_disturbances(
             ds = exps.DATASETS[tr.dataset]
             assert ds.task == exp.task, f"{exp.key}: {tr.label} trains on a {ds.task} dataset"
             assert tr.demos <= ds.episodes, f"{exp.key}: {tr.label} wants {tr.demos} demos of {ds.episodes}"
+            tree: dict[str, object] = {}
+            for override in tr.inference:  # evaluation-only overrides: valid config keys and values
+                apply_override(tree, *parse_override(override))
+            Config.model_validate(tree)
         for test in exp.tests:
             assert resolve_variants(task, parse_objects(test.objects))
             check_disturbance(test.disturbance, task.name, task.disturbances())
@@ -172,3 +178,20 @@ def test_the_report_names_the_model_size_of_each_checkpoint(exps: ModuleType) ->
     assert recipe("grasping-grasping-multi-vista-mid-d20-s6000-lr0.0003") == "6000 @ 3e-04, mid size"
     assert recipe("grasping-grasping-multi-vista-simple-dp3-d20-s6000-lr0.0003") == "6000 @ 3e-04, simple-dp3 size"
     assert recipe("grasping-grasping-multi-dp3-wrist-d20-s2000") == "2000 @ 1e-04"
+
+
+def test_evaluation_only_overrides_reach_vista_rt_eval(
+    exps: ModuleType, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls: list[list[str]] = []
+    monkeypatch.setattr(exps, "_run", lambda cmd, log: calls.append([str(c) for c in cmd]))
+    exp = exps.EXPERIMENTS["reference"]
+    tr = exps.Train("x", "vista", "grasping-multi", preset="simple-dp3", inference=("policy.inference_steps=3",))
+    ckpt = tmp_path / "ckpt"
+    exps.evaluate(exp, tr, exp.tests[0], ckpt, tmp_path, 40)
+    (cmd,) = calls
+    assert cmd[cmd.index("eval") - 2 : cmd.index("eval")] == ["--set", "policy.inference_steps=3"]
+    assert f"policy.checkpoint={ckpt}" in cmd and cmd[cmd.index("--name") + 1] == "x--seen"
+    # a row without overrides sets nothing more
+    exps.evaluate(exp, exps.Train("y", "vista", "grasping-multi"), exp.tests[0], ckpt, tmp_path, 40)
+    assert "policy.inference_steps=3" not in calls[1]
