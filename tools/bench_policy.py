@@ -93,9 +93,9 @@ def time_models(
     gens = [torch.Generator().manual_seed(0) for _ in models]
     out: list[list[float]] = [[] for _ in models]
     with torch.inference_mode():
-        for model, obs in models:
+        for k, (model, obs) in enumerate(models):
             for _ in range(warmup):
-                model.predict_action(obs, generator=gens[0])
+                model.predict_action(obs, generator=gens[k])
         while len(out[0]) < calls:
             n = min(block, calls - len(out[0]))
             for k, (model, obs) in enumerate(models):

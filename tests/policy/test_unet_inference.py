@@ -125,3 +125,26 @@ def test_compiled_step_is_the_same_function() -> None:
     assert packed.compiled and packed.step is not packed._step
     compiled = m.predict_action(obs, generator=torch.Generator().manual_seed(5))
     assert torch.allclose(compiled, eager, atol=1e-5)
+
+
+def test_a_compiler_that_does_not_work_is_one_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch._inductor.config as inductor
+
+    from vista_rt.policy.learned import compile_for_inference
+
+    monkeypatch.setattr(inductor, "fx_graph_cache", False)  # a cached kernel would need no compiler
+    monkeypatch.setattr(inductor.cpp, "cxx", ("/nonexistent/c++",))
+    torch._dynamo.reset()
+    m = small_model(down_dims=(16, 24))
+    try:
+        with pytest.raises(RuntimeError, match=r"^policy\.compile: torch\.compile of the UNet step failed: ") as exc:
+            compile_for_inference(m)
+        assert "\n" not in str(exc.value) and "C++ compiler" in str(exc.value)
+        # the model is left on its eager step, and still answers
+        assert not m.compile_inference
+        obs = example_obs(m)
+        assert torch.allclose(
+            m.predict_action(obs, torch.Generator().manual_seed(0)), module_predict(m, obs, 0), atol=1e-5
+        )
+    finally:
+        torch._dynamo.reset()
