@@ -107,23 +107,15 @@ def time_models(
 
 
 class ModuleForward:
-    """``predict_action`` through the UNet module's own ``forward`` at every DDIM step (aten
-    convolutions, FiLM products per step): the code path before the inference form, as a
-    yardstick for it."""
+    """A model whose ``predict_action`` runs the UNet module's own forward at every DDIM step
+    (``unet_forward=True``: aten convolutions, FiLM products per step), the code path before the
+    inference form, as a yardstick for it."""
 
     def __init__(self, model: Any) -> None:
         self.model = model
 
     def predict_action(self, obs: dict[str, Any], generator: Any = None) -> Any:
-        import torch
-
-        m = self.model
-        cond = m.encode(obs)
-        n = m.config.num_inference_steps
-        x = torch.randn((cond.shape[0], m.config.horizon, 7), generator=generator)
-        for t in m.scheduler.timesteps(n):
-            x = m.scheduler.step(m.unet(x, torch.full((1,), t, dtype=torch.long), cond), t, x, n)
-        return m.normaliser.unnormalise("action", x)
+        return self.model.predict_action(obs, generator=generator, unet_forward=True)
 
 
 async def _lateness(period: float, seconds: float, work: Any) -> list[float]:

@@ -76,6 +76,8 @@ def test_predict_action_equals_the_loop_through_the_module() -> None:
     obs = example_obs(m)
     got = m.predict_action(obs, generator=torch.Generator().manual_seed(3))
     assert torch.allclose(got, module_predict(m, obs, 3), atol=1e-5)
+    yardstick = m.predict_action(obs, generator=torch.Generator().manual_seed(3), unet_forward=True)
+    assert torch.allclose(yardstick, module_predict(m, obs, 3), atol=1e-6)
 
 
 def test_the_inference_form_follows_the_weights() -> None:
@@ -127,17 +129,18 @@ def test_compiled_step_is_the_same_function() -> None:
     assert torch.allclose(compiled, eager, atol=1e-5)
 
 
-def test_a_compiler_that_does_not_work_is_one_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_compiler_that_does_not_work_is_one_clear_error() -> None:
     import torch._inductor.config as inductor
 
     from vista_rt.policy.learned import compile_for_inference
 
-    monkeypatch.setattr(inductor, "fx_graph_cache", False)  # a cached kernel would need no compiler
-    monkeypatch.setattr(inductor.cpp, "cxx", ("/nonexistent/c++",))
-    torch._dynamo.reset()
     m = small_model(down_dims=(16, 24))
+    torch._dynamo.reset()
     try:
-        with pytest.raises(RuntimeError, match=r"^policy\.compile: torch\.compile of the UNet step failed: ") as exc:
+        # Inductor's own config patch (restored on exit); no cached kernel, which would need no compiler
+        no_compiler = inductor.patch({"fx_graph_cache": False, "cpp.cxx": ("/nonexistent/c++",)})
+        failed = pytest.raises(RuntimeError, match=r"^policy\.compile: torch\.compile of the UNet step failed: ")
+        with no_compiler, failed as exc:
             compile_for_inference(m)
         assert "\n" not in str(exc.value) and "C++ compiler" in str(exc.value)
         # the model is left on its eager step, and still answers

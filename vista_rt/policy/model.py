@@ -311,16 +311,27 @@ class PolicyModel(nn.Module):
     # ------------------------------------------------------------------ inference
 
     @torch.no_grad()
-    def predict_action(self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None) -> Tensor:
+    def predict_action(
+        self, obs: Mapping[str, Tensor], generator: torch.Generator | None = None, *, unet_forward: bool = False
+    ) -> Tensor:
         """(B, horizon, 7) actions in physical units: the encoders run once, then
         ``num_inference_steps`` DDIM steps from Gaussian noise drawn from ``generator``; the UNet in
         its inference form (FiLM once per chunk, convolutions as products; compiled when
-        :attr:`compile_inference`)."""
+        :attr:`compile_inference`). ``unet_forward``: the UNet module's own forward at every step
+        instead, the same function (the yardstick the benchmark times the inference form against)."""
         cond = self.encode(obs)
         n = self.config.num_inference_steps
         x = _randn((cond.shape[0], self.config.horizon, ACTION_DIM), generator, cond.device)
         timesteps = self.scheduler.timesteps(n)
-        denoise = self.packed_unet().chunk(cond, timesteps)
+        if unet_forward:
+            steps = [torch.full((1,), t, dtype=torch.long, device=cond.device) for t in timesteps]
+
+            def denoise(sample: Tensor, k: int) -> Tensor:
+                out: Tensor = self.unet(sample, steps[k], cond)
+                return out
+
+        else:
+            denoise = self.packed_unet().chunk(cond, timesteps)
         for k, t in enumerate(timesteps):
             x = self.scheduler.step(denoise(x, k), t, x, n)
         return self.normaliser.unnormalise("action", x)

@@ -289,8 +289,7 @@ class ChunkDenoiser:
 
     def __init__(self, packed: PackedUnet, global_cond: Tensor, timesteps: Sequence[int]) -> None:
         self.packed = packed
-        self.timesteps = list(timesteps)
-        t = torch.tensor(self.timesteps, dtype=torch.long, device=global_cond.device)
+        t = torch.tensor(list(timesteps), dtype=torch.long, device=global_cond.device)
         step = F.mish(packed.unet.step_embed(t))  # (T, E)
         g = F.mish(global_cond)  # (B, G)
         e = step.shape[1]
